@@ -15,7 +15,7 @@ import numpy as np
 from minari.storage import get_dataset_path
 
 from sb3_coql.common.offline_data import DatasetError, OfflineData
-from sb3_coql.datasets.registry import get_dataset_builder, list_buildable_datasets
+from sb3_coql.datasets.registry import build_dataset, list_buildable_datasets
 
 # D4RL layout, shared by hdf5, npz and dict sources.
 _REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -153,9 +153,9 @@ def _from_minari_id(dataset_id: str) -> OfflineData:
                 "Fix: delete that folder and download or build the dataset again."
             ) from error
         return _from_minari(dataset)
-    builder = get_dataset_builder(dataset_id)
-    if builder is not None:
-        return _from_minari(builder())
+    built = build_dataset(dataset_id)
+    if built is not None:
+        return _from_minari(built)
     root = get_dataset_path()
     raise DatasetError(
         f"'{dataset_id}' is neither stored locally nor buildable by sb3-coql. Minari looked in {root} "
