@@ -16,12 +16,13 @@ finish in under an hour on a 2-core CPU; ``--full`` trains every run for the ``n
 """
 
 import argparse
+import inspect
 import json
 import os
 import platform
 import time
 from concurrent.futures import ProcessPoolExecutor
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -62,7 +63,11 @@ def train_and_evaluate(job: dict) -> dict:
     n_timesteps, hyperparameters = load_hyperparameters(job["algo"], ENV_ID)
     steps = job["steps"] or n_timesteps
     hyperparameters.pop("dataset", None)
-    model = ALGORITHMS[job["algo"]](
+    algorithm = ALGORITHMS[job["algo"]]
+    if "actor_lr_decay_steps" in inspect.signature(algorithm).parameters:
+        # IDQL and BC decay the actor's learning rate over the whole run, whatever its budget.
+        hyperparameters["actor_lr_decay_steps"] = steps
+    model = algorithm(
         "MlpPolicy",
         gym.make(ENV_ID),
         dataset=job["dataset"],
@@ -203,7 +208,7 @@ def main() -> None:
     runs = [run for run in finished if (run["configuration"], run["dataset"], run["seed"]) in expected]
     report = {
         "benchmark": "navigation_chunking",
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
         "budget": "full" if args.full else "quick",
         "gradient_steps": budget["steps"] or "n_timesteps of zoo_configs/<algo>.yml",
