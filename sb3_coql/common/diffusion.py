@@ -1,5 +1,6 @@
 """DDPM machinery shared by every diffusion policy of the package: noise schedules, forward noising,
-the reverse step, full sampling and the time-conditioned noise-prediction network."""
+the reverse step, full DDPM sampling, strided DDIM sampling in fewer steps, and the time-conditioned
+noise-prediction network."""
 
 import math
 from typing import Literal
@@ -91,6 +92,9 @@ class DiffusionSchedule(nn.Module):
         }
         for name, table in tables.items():
             self.register_buffer(name, table.float(), persistent=False)
+        # The same tables as Python numbers (float32 values), for the sampling loops: every row of a sampled
+        # batch is at the same step, so a scalar multiply replaces a gather and a broadcast per table and step.
+        self._step_constants = {name: table.float().tolist() for name, table in tables.items()}
 
     @staticmethod
     def _gather(table: th.Tensor, t: th.Tensor, like: th.Tensor) -> th.Tensor:
@@ -127,25 +131,103 @@ class DiffusionSchedule(nn.Module):
         ) * noisy
         return mean + self._gather(self.posterior_std, t, noisy) * noise
 
+    def validate_inference_steps(self, n_inference_steps: int) -> None:
+        """Raise a ValueError naming the problem when ``n_inference_steps`` is not a number of steps this chain has."""
+        if not 1 <= n_inference_steps <= self.n_diffusion_steps:
+            raise ValueError(
+                f"n_inference_steps must be between 1 and n_diffusion_steps={self.n_diffusion_steps}, got "
+                f"{n_inference_steps}: sampling can skip steps of the trained chain (DDIM), not add steps to it."
+            )
+
+    def _denoise_all_rows(
+        self, denoiser: "NoisePredictionNetwork", action: th.Tensor, step: int, features: th.Tensor
+    ) -> th.Tensor:
+        """The denoiser's noise prediction for every row of ``action``, all at ``step``."""
+        t = th.full((action.shape[0],), step, device=action.device, dtype=th.long)
+        return denoiser(action, t, features)
+
+    def _start_at_step(self, noisy: th.Tensor, step: int, predicted_noise: th.Tensor) -> th.Tensor:
+        """``predict_start_from_noise`` for a batch whose rows are all at ``step``."""
+        constants = self._step_constants
+        start = (
+            constants["sqrt_recip_alphas_cumprod"][step] * noisy
+            - constants["sqrt_recipm1_alphas_cumprod"][step] * predicted_noise
+        )
+        return start.clamp(-1.0, 1.0) if self.clip_denoised else start
+
     def sample(
         self,
         denoiser: "NoisePredictionNetwork",
         features: th.Tensor,
         action_dim: int,
         generator: th.Generator | None = None,
+        n_inference_steps: int | None = None,
     ) -> th.Tensor:
         """
-        Run the whole reverse chain from x_T ~ N(0, I) to x_0, one action per row of ``features``.
+        Sample one action per row of ``features``, starting from x_T ~ N(0, I).
 
-        Gradients flow through it when grad mode is on (Diffusion-QL needs that).
+        With ``n_inference_steps`` None or T this is the whole DDPM reverse chain (T denoiser calls); with
+        fewer, it is DDIM over that many evenly strided steps (:meth:`ddim_sample`). Gradients flow
+        through it when grad mode is on (Diffusion-QL needs that).
         """
+        if n_inference_steps is not None and n_inference_steps != self.n_diffusion_steps:
+            return self.ddim_sample(denoiser, features, action_dim, n_inference_steps, generator)
         batch_size = features.shape[0]
+        constants = self._step_constants
         action = th.randn(batch_size, action_dim, device=features.device, generator=generator)
         for step in range(self.n_diffusion_steps, 0, -1):
-            t = th.full((batch_size,), step, device=features.device, dtype=th.long)
             noise = th.randn(action.shape, device=features.device, generator=generator)
-            action = self.reverse_step(action, t, denoiser(action, t, features), noise)
+            # reverse_step at one step for every row, with the step's constants as scalars (same values).
+            predicted_noise = self._denoise_all_rows(denoiser, action, step, features)
+            start = self._start_at_step(action, step, predicted_noise)
+            mean = constants["posterior_coef_start"][step] * start + constants["posterior_coef_current"][step] * action
+            action = mean + constants["posterior_std"][step] * noise
         return action
+
+    def ddim_sample(
+        self,
+        denoiser: "NoisePredictionNetwork",
+        features: th.Tensor,
+        action_dim: int,
+        n_inference_steps: int,
+        generator: th.Generator | None = None,
+    ) -> th.Tensor:
+        """
+        Deterministic DDIM (Song et al. 2021) from x_T ~ N(0, I) in ``n_inference_steps`` denoiser calls.
+
+        Each step predicts x_0 (clipped to the action box when ``clip_denoised``), recovers the noise that this
+        x_0 implies and re-noises it to the next, lower step of :func:`ddim_timesteps`:
+        a_s = sqrt(alpha-bar_s) x_0 + sqrt(1 - alpha-bar_s) eps. It is the first-order DPM-Solver, the sampler
+        EDP uses (15 steps) so that T can be long; it needs no retraining, only the trained chain's tables.
+        """
+        self.validate_inference_steps(n_inference_steps)
+        constants = self._step_constants
+        action = th.randn(features.shape[0], action_dim, device=features.device, generator=generator)
+        steps = ddim_timesteps(self.n_diffusion_steps, n_inference_steps)
+        for current, following in zip(steps, [*steps[1:], 0], strict=True):
+            predicted_noise = self._denoise_all_rows(denoiser, action, current, features)
+            start = self._start_at_step(action, current, predicted_noise)
+            signal_scale, noise_scale = constants["sqrt_alphas_cumprod"], constants["sqrt_one_minus_alphas_cumprod"]
+            noise = (action - signal_scale[current] * start) / noise_scale[current]
+            action = signal_scale[following] * start + noise_scale[following] * noise
+        return action
+
+
+def ddim_timesteps(n_diffusion_steps: int, n_inference_steps: int) -> list[int]:
+    """``n_inference_steps`` distinct steps spread evenly from T down to 1 (distinct because n_inference_steps <= T)."""
+    return th.linspace(n_diffusion_steps, 1, n_inference_steps).round().long().tolist()
+
+
+def ddim_sample(
+    schedule: DiffusionSchedule,
+    denoiser: "NoisePredictionNetwork",
+    features: th.Tensor,
+    action_dim: int,
+    n_sampling_steps: int,
+    generator: th.Generator | None = None,
+) -> th.Tensor:
+    """Function form of :meth:`DiffusionSchedule.ddim_sample` (EDP's name for the number of steps)."""
+    return schedule.ddim_sample(denoiser, features, action_dim, n_sampling_steps, generator)
 
 
 class SinusoidalTimeEmbedding(nn.Module):

@@ -1,6 +1,7 @@
 """The policies every algorithm of the package builds on: the observation normaliser and IQL critics shared
 by all (OfflinePolicy), and the DDPM actor with energy-based action selection (DiffusionPolicy)."""
 
+import inspect
 from typing import Any
 
 import numpy as np
@@ -95,7 +96,15 @@ class OfflinePolicy(BasePolicy):
             self.value_net.optimizer = self.make_optimizer(self.value_net, lr_schedule)
 
     def make_optimizer(self, module: nn.Module, lr_schedule: Schedule) -> th.optim.Optimizer:
-        return self.optimizer_class(module.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        """
+        ``optimizer_class`` over ``module``'s parameters. Optimizers that have a multi-tensor implementation
+        (Adam, AdamW, ...) use it unless ``optimizer_kwargs`` chooses: PyTorch defaults to it on CUDA only, and
+        on CPU too it is the same update in a few batched ops instead of a dozen per parameter tensor.
+        """
+        kwargs = dict(self.optimizer_kwargs)
+        if "foreach" in inspect.signature(self.optimizer_class).parameters and not {"foreach", "fused"} & set(kwargs):
+            kwargs["foreach"] = True
+        return self.optimizer_class(module.parameters(), lr=lr_schedule(1), **kwargs)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -171,6 +180,10 @@ class DiffusionPolicy(OfflinePolicy):
     :param time_embedding_dim: size of the diffusion-step embedding
     :param chunk_size: H, the number of consecutive actions denoised (and scored) as one chunk; 1 is single actions
     :param n_action_steps: k <= H, the actions of each chosen chunk executed before replanning (default: H)
+    :param n_inference_steps: denoiser calls per sampled action in ``predict``: None (default) samples the
+        policy's own chain (T steps of DDPM for every algorithm but EDP, whose default is its ``n_sampling_steps``);
+        fewer than T samples by DDIM over that many evenly strided steps of the trained chain, without retraining.
+        Saved with the model; it can be changed on a loaded model (``model.policy.n_inference_steps = 2``)
     :param kwargs: the critic and optimizer arguments of :class:`OfflinePolicy`
     """
 
@@ -188,6 +201,7 @@ class DiffusionPolicy(OfflinePolicy):
         time_embedding_dim: int = 16,
         chunk_size: int = 1,
         n_action_steps: int | None = None,
+        n_inference_steps: int | None = None,
         **kwargs: Any,
     ):
         self.n_action_steps = resolve_n_action_steps(chunk_size, n_action_steps)
@@ -199,7 +213,30 @@ class DiffusionPolicy(OfflinePolicy):
         self.n_action_samples = n_action_samples
         self.selection_temperature = selection_temperature
         self.time_embedding_dim = time_embedding_dim
+        self._n_inference_steps: int | None = None
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+        self.n_inference_steps = n_inference_steps
+
+    @property
+    def n_inference_steps(self) -> int | None:
+        """Denoiser calls per sampled action in ``predict``; None: :attr:`default_inference_steps`."""
+        return self._n_inference_steps
+
+    @n_inference_steps.setter
+    def n_inference_steps(self, n_inference_steps: int | None) -> None:
+        if n_inference_steps is not None:
+            self.schedule.validate_inference_steps(n_inference_steps)
+        self._n_inference_steps = n_inference_steps
+
+    @property
+    def default_inference_steps(self) -> int:
+        """The steps ``predict`` takes when ``n_inference_steps`` is None: the whole chain of T DDPM steps."""
+        return self.n_diffusion_steps
+
+    @property
+    def inference_steps(self) -> int:
+        """The denoiser calls ``predict`` makes per sampled action (DDPM when it is T, DDIM when fewer)."""
+        return self.default_inference_steps if self._n_inference_steps is None else self._n_inference_steps
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
@@ -221,12 +258,13 @@ class DiffusionPolicy(OfflinePolicy):
             time_embedding_dim=self.time_embedding_dim,
             chunk_size=self.chunk_size,
             n_action_steps=self.n_action_steps,
+            n_inference_steps=self.n_inference_steps,
         )
         return data
 
     def sample_actions(self, features: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
-        """One action per row of ``features`` from the full reverse chain."""
-        return self.schedule.sample(self.actor, features, self.action_dim, generator)
+        """One action per row of ``features`` in :attr:`inference_steps` denoiser calls (DDPM for T, else DDIM)."""
+        return self.schedule.sample(self.actor, features, self.action_dim, generator, self.inference_steps)
 
     def candidate_scores(self, features: th.Tensor, candidates: th.Tensor) -> th.Tensor:
         """Q of every candidate (batch, N, action_dim) of its observation, shape (batch, N), in one pass."""
