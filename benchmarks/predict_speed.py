@@ -1,11 +1,15 @@
 """Latency of ``predict`` with energy-based selection: one observation and a batch, side by side in one run.
 
 Writes ``benchmarks/results/predict_speed.{json,md}`` (min / median / max over repeats, machine and date).
-Example: ``python benchmarks/predict_speed.py --algos coql --n-action-samples 50 --steps 5``
+Example: ``python benchmarks/predict_speed.py --algos coql --n-action-samples 50 --steps 5 --threads 1 2``
+
+``--threads`` repeats every measurement with that many torch threads: one observation (50 candidates) is too
+small to split between threads, a batch of 16 (800 candidates) is not.
 """
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -30,6 +34,10 @@ def latency_ms(model, observations: np.ndarray, repeats: int) -> list[float]:
     return timings
 
 
+def summary(timings: list[float]) -> dict[str, float]:
+    return {"min": min(timings), "median": statistics.median(timings), "max": max(timings)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", nargs="+", default=["coql"], choices=sorted(ALGORITHMS))
@@ -37,6 +45,7 @@ def main() -> None:
     parser.add_argument("--n-action-samples", type=int, default=50)
     parser.add_argument("--batch-size", type=int, default=16, help="observations in the batched call")
     parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--threads", nargs="+", type=int, default=[1], help="torch threads (CPU)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--output", default=str(RESULTS / "predict_speed"))
     args = parser.parse_args()
@@ -51,26 +60,33 @@ def main() -> None:
                 "MlpPolicy", BoxEnv(), dataset=dataset, seed=0, device=args.device,
                 n_diffusion_steps=n_steps, n_action_samples=args.n_action_samples,
             )
-            latency_ms(model, batch, 10)  # warm-up
-            one, many = [], []
-            for _ in range(5):  # interleaved, so machine noise hits both alike
-                one += latency_ms(model, single, args.repeats // 5)
-                many += latency_ms(model, batch, args.repeats // 5)
-            rows.append(
-                {
-                    "algo": algo,
-                    "n_diffusion_steps": n_steps,
-                    "n_action_samples": args.n_action_samples,
-                    "one_observation_ms": {"min": min(one), "median": statistics.median(one), "max": max(one)},
-                    f"batch_{args.batch_size}_ms": {"min": min(many), "median": statistics.median(many), "max": max(many)},
-                    "batch_over_one": statistics.median(many) / statistics.median(one),
-                }
-            )
+            one: dict[int, list[float]] = {threads: [] for threads in args.threads}
+            many: dict[int, list[float]] = {threads: [] for threads in args.threads}
+            for threads in args.threads:
+                th.set_num_threads(threads)
+                latency_ms(model, batch, 10)  # warm-up
+            for _ in range(5):  # interleaved, so machine noise hits every setting alike
+                for threads in args.threads:
+                    th.set_num_threads(threads)
+                    one[threads] += latency_ms(model, single, args.repeats // 5)
+                    many[threads] += latency_ms(model, batch, args.repeats // 5)
+            for threads in args.threads:
+                rows.append(
+                    {
+                        "algo": algo,
+                        "n_diffusion_steps": n_steps,
+                        "n_action_samples": args.n_action_samples,
+                        "torch_threads": threads,
+                        "one_observation_ms": summary(one[threads]),
+                        f"batch_{args.batch_size}_ms": summary(many[threads]),
+                        "batch_over_one": statistics.median(many[threads]) / statistics.median(one[threads]),
+                    }
+                )
     report = {
         "benchmark": "predict_speed",
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "device": str(model.device), "torch": th.__version__,
-                    "torch_threads": th.get_num_threads()},
+                    "cpu_count": os.cpu_count()},
         "results": rows,
     }
     output = Path(args.output)
@@ -80,13 +96,13 @@ def main() -> None:
         f"predict latency (deterministic energy-based selection, {args.repeats} calls each) on {report['machine']['device']}, "
         f"{report['machine']['platform']}, {report['date']}",
         "",
-        f"| algorithm | T | N | one observation (ms, median [min, max]) | batch of {args.batch_size} (ms) | batch / one |",
-        "|---|---|---|---|---|---|",
+        f"| algorithm | T | N | torch threads | one observation (ms, median [min, max]) | batch of {args.batch_size} (ms) | batch / one |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         one, many = row["one_observation_ms"], row[f"batch_{args.batch_size}_ms"]
         lines.append(
-            f"| {row['algo']} | {row['n_diffusion_steps']} | {row['n_action_samples']} "
+            f"| {row['algo']} | {row['n_diffusion_steps']} | {row['n_action_samples']} | {row['torch_threads']} "
             f"| {one['median']:.2f} [{one['min']:.2f}, {one['max']:.2f}] "
             f"| {many['median']:.2f} [{many['min']:.2f}, {many['max']:.2f}] | {row['batch_over_one']:.2f} |"
         )

@@ -3,12 +3,20 @@ side by side in one run (interleaved repeats, so machine noise hits every config
 
 Writes ``benchmarks/results/update_speed.json`` and ``.md`` with the machine and the date.
 Example: ``python benchmarks/update_speed.py --algos coql --steps 5 20 50 100``
+
+``--memory`` measures memory instead: each configuration trains in a fresh process, which records its resident
+memory (RSS) after a warm-up and then every ``--memory-interval`` steps, the peak RSS (``getrusage``) and, on CUDA,
+the peak of allocated GPU memory; a steady RSS after the warm-up means no allocation grows with the steps.
+It writes ``update_speed_memory.{json,md}``. Example: ``python benchmarks/update_speed.py --memory --steps 5 100``
 """
 
 import argparse
 import inspect
 import json
+import multiprocessing
+import os
 import platform
+import resource
 import statistics
 import time
 from datetime import datetime, timezone
@@ -59,6 +67,81 @@ def steps_per_second(model, n_updates: int, batch_size: int) -> float:
     return n_updates / (time.perf_counter() - start)
 
 
+def resident_memory_mb() -> float:
+    """The process's current resident set size (Linux /proc), in MiB."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def memory_of_training(algo: str, n_steps: int | None, total_updates: int, interval: int, batch_size: int,
+                       device: str) -> dict:
+    """Train one fresh model in this process and record its memory (run it in a fresh process)."""
+    th.set_num_threads(1)
+    chain = {"n_diffusion_steps": n_steps} if n_steps is not None else {}
+    model = ALGORITHMS[algo]("MlpPolicy", BoxEnv(), dataset=random_dataset(), seed=0, device=device, **chain)
+    model._setup_learn(1)
+    model.train(gradient_steps=interval, batch_size=batch_size)  # warm-up: optimizer states, allocator pools
+    rss = [resident_memory_mb()]
+    for _ in range(total_updates // interval):
+        model.train(gradient_steps=interval, batch_size=batch_size)
+        rss.append(resident_memory_mb())
+    cuda = model.device.type == "cuda"
+    return {
+        "algo": algo,
+        "n_diffusion_steps": n_steps,
+        "device": str(model.device),
+        "rss_mb_after_warmup_then_every_interval": rss,
+        "rss_growth_kb_per_step": 1024 * (rss[-1] - rss[0]) / (interval * (len(rss) - 1)),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_cuda_allocated_mb": th.cuda.max_memory_allocated() / 2**20 if cuda else None,
+    }
+
+
+def memory_main(args: argparse.Namespace) -> None:
+    configurations = []
+    for algo in args.algos:
+        has_chain = "n_diffusion_steps" in inspect.signature(ALGORITHMS[algo]).parameters
+        configurations += [(algo, n) for n in args.steps] if has_chain else [(algo, None)]
+    rows = []
+    # A fresh process per configuration: the peak RSS of a process only ever grows.
+    context = multiprocessing.get_context("spawn")
+    for algo, n_steps in configurations:
+        with context.Pool(1) as pool:
+            rows.append(pool.apply(memory_of_training, (algo, n_steps, args.memory_updates, args.memory_interval,
+                                                        args.batch_size, args.device)))
+        print(rows[-1])
+    report = {
+        "benchmark": "update_speed_memory",
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "machine": {"platform": platform.platform(), "device": rows[0]["device"] if rows else args.device,
+                    "torch": th.__version__},
+        "settings": {"updates_after_warmup": args.memory_updates, "interval": args.memory_interval,
+                     "batch_size": args.batch_size, "observation_dim": OBSERVATION_DIM, "action_dim": ACTION_DIM,
+                     "dataset_transitions": N_TRANSITIONS},
+        "results": rows,
+    }
+    output = Path(args.output + "_memory")
+    output.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    lines = [
+        f"Training memory ({args.memory_interval} warm-up updates, then {args.memory_updates} updates, batch "
+        f"{args.batch_size}, {N_TRANSITIONS}-transition dataset, one fresh process each) on {report['machine']['device']}, "
+        f"{report['machine']['platform']}, {report['date']}",
+        "",
+        "| algorithm | T | peak RSS (MiB) | RSS after warm-up (MiB) | RSS at the end (MiB) | RSS growth (KiB / step) |"
+        + (" peak CUDA allocated (MiB) |" if rows and rows[0]["peak_cuda_allocated_mb"] is not None else ""),
+        "|---|---|---|---|---|---|" + ("---|" if rows and rows[0]["peak_cuda_allocated_mb"] is not None else ""),
+    ]
+    for row in rows:
+        rss = row["rss_mb_after_warmup_then_every_interval"]
+        cuda = f" {row['peak_cuda_allocated_mb']:.1f} |" if row["peak_cuda_allocated_mb"] is not None else ""
+        lines.append(
+            f"| {row['algo']} | {row['n_diffusion_steps'] or 'no chain'} | {row['peak_rss_mb']:.0f} | {rss[0]:.0f} "
+            f"| {rss[-1]:.0f} | {row['rss_growth_kb_per_step']:.2f} |{cuda}"
+        )
+    output.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", nargs="+", default=sorted(ALGORITHMS), choices=sorted(ALGORITHMS))
@@ -69,9 +152,15 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--full", action="store_true", help="full budget: 500 updates x 5 repeats (GPU machines)")
     parser.add_argument("--output", default=str(RESULTS / "update_speed"))
+    parser.add_argument("--memory", action="store_true", help="measure training memory instead of speed")
+    parser.add_argument("--memory-updates", type=int, default=300, help="--memory: updates after the warm-up")
+    parser.add_argument("--memory-interval", type=int, default=50, help="--memory: updates between RSS readings")
     args = parser.parse_args()
     if args.full:
         args.updates, args.repeats = 500, 5
+    if args.memory:
+        memory_main(args)
+        return
 
     dataset = random_dataset()
     models = {}
