@@ -26,7 +26,11 @@ setup(
     extras_require={
         "mujoco": ["mujoco==3.11.0", "gymnasium-robotics>=1.4.2,<1.5"],
         "plots": ["matplotlib"],
-        "zoo": ["rl_zoo3[plots]>=2.9.2", "requests", "pandas", "optuna"],
+        # `python -m sb3_coql.datasets build`: the RL Zoo's SAC hyperparameters and algorithm table, MuJoCo envs.
+        "datasets": ["rl_zoo3>=2.9.2", "mujoco==3.11.0"],
+        # optuna>=4: rl_zoo3 opens `--storage x.log` as optuna.storages.journal.JournalFileBackend (new in 4.0).
+        # pandas writes the --optimize report, moviepy the record_video mp4, tensorboard the -tb logs.
+        "zoo": ["rl_zoo3[plots]>=2.9.2", "requests", "pandas", "optuna>=4.0", "moviepy", "tensorboard"],
         "tests": [
             "pytest",
             "pytest-xdist",

@@ -1,4 +1,8 @@
-# CoQL. Defaults not listed here are the class defaults (IQL critic settings, Diffusion-QL policy settings).
+# CoQL (Consistent Q-Learning, ../shared/paper). The paper has no per-task hyperparameter table: it builds on an
+# IQL critic and Diffusion-QL's policy, so each domain takes IQL's expectile and inverse temperature (alpha of
+# Eq. 11 plays IQL's beta; Kostrikov et al. 2022, its experimental details) and Diffusion-QL's policy settings (T 5, VP
+# schedule, lr 3e-4). Unlisted keys are the class defaults. n_timesteps counts gradient steps.
+
 sb3_coql/Navigation-v0:
   n_timesteps: 10000
   policy: MlpPolicy
@@ -6,3 +10,50 @@ sb3_coql/Navigation-v0:
   # Measured here: at 3e-4 the diffusion policy is still blurry after 10k steps (0% success); at 1e-3
   # both seeds tried reach the goal in every evaluation episode at 10k (benchmarks/results/navigation_*).
   learning_rate: 0.001
+
+sb3_coql/Bandit-v0:
+  # The settings of the paper's bandit figure as `python -m sb3_coql.experiments.bandit_critic` runs them.
+  n_timesteps: 10000
+  policy: MlpPolicy
+  dataset: bandit/gaussian-v0
+  learning_rate: 0.001
+  # Fig. 3 shows Q~ up to t = 20, so the chain has 20 steps.
+  n_diffusion_steps: 20
+  # 0.005 left Q~ at t = 20 0.42 off the true value after 4000 steps; 0.05 (consistency models' 0.95 decay) 0.08.
+  consistency_tau: 0.05
+  policy_kwargs: "dict(net_arch=[64, 64], critic_net_arch=[128, 128], consistent_critic_net_arch=[128, 128])"
+
+# Gym locomotion: IQL's values (expectile 0.7, beta 3, rewards scaled by 1000 / return range, 1M steps).
+Hopper-v5: &locomotion
+  n_timesteps: 1000000
+  policy: MlpPolicy
+  dataset: mujoco/hopper/medium-expert-v0
+  learning_rate: 0.0003
+  expectile: 0.7
+  temperature: 3.0
+  normalize_returns: true
+
+HalfCheetah-v5:
+  <<: *locomotion
+  dataset: mujoco/halfcheetah/medium-expert-v0
+
+Walker2d-v5:
+  <<: *locomotion
+  dataset: mujoco/walker2d/medium-expert-v0
+
+# Adroit and Kitchen: IQL's values for both (expectile 0.7, beta 0.5, 1M steps; rewards unscaled).
+AdroitHandPen-v1:
+  n_timesteps: 1000000
+  policy: MlpPolicy
+  dataset: D4RL/pen/human-v2
+  learning_rate: 0.0003
+  expectile: 0.7
+  temperature: 0.5
+
+FrankaKitchen-v1:
+  n_timesteps: 1000000
+  policy: MlpPolicy
+  dataset: D4RL/kitchen/mixed-v2
+  learning_rate: 0.0003
+  expectile: 0.7
+  temperature: 0.5
