@@ -164,6 +164,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="parallel training processes")
     parser.add_argument("--runs-dir", default="results/navigation_chunking", help="one JSON per finished run")
     parser.add_argument("--output", default=str(RESULTS / "navigation_chunking"))
+    parser.add_argument(
+        "--report-only", action="store_true",
+        help="train nothing: write the tables from the runs already in --runs-dir (missing ones show as –)",
+    )
     args = parser.parse_args()
 
     budget = dict(FULL if args.full else QUICK)
@@ -191,6 +195,8 @@ def main() -> None:
                         "chunk_size": args.chunk_size, "n_action_steps": args.n_action_steps, "path": str(path),
                     }
                 )
+    if args.report_only:
+        jobs = []
     print(f"{len(finished)} runs already in {runs_dir}, {len(jobs)} to train on {args.workers} workers", flush=True)
     start = time.perf_counter()
     # Slowest configurations first, so the workers finish together.
@@ -211,6 +217,7 @@ def main() -> None:
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
         "budget": "full" if args.full else "quick",
+        "runs_finished": f"{len(runs)} of {len(expected)}",
         "gradient_steps": budget["steps"] or "n_timesteps of zoo_configs/<algo>.yml",
         "seeds": budget["seeds"],
         "n_eval_episodes": budget["n_eval_episodes"],
@@ -234,7 +241,8 @@ def write_report(report: dict, labels: list[str], datasets: list[str], output: P
         f"H = {report['chunk_size']}, k = {report['n_action_steps']}, {report['n_eval_episodes']} deterministic "
         f"evaluation episodes per run; mean ± std over seeds (number of seeds in brackets); demonstrations: the "
         f"dataset's own episodes (return ± std over episodes). {report['date']}, {report['machine']['platform']}, "
-        f"{report['machine']['cpus']} CPUs, {report['train_seconds_total']:.0f} s of training in all."
+        f"{report['machine']['cpus']} CPUs, {report['train_seconds_total']:.0f} s of training wall time summed over runs; "
+        f"{report['runs_finished']} runs finished."
     )
     lines = [header, ""]
     lines += markdown_table(
