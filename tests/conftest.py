@@ -1,5 +1,8 @@
 """Shared fixtures: an isolated Minari storage, and the good/bad-actions task."""
 
+import sys
+
+import gymnasium
 import numpy as np
 import pytest
 import torch as th
@@ -23,6 +26,22 @@ def isolated_minari_storage(tmp_path_factory: pytest.TempPathFactory):
     mp.setenv("MINARI_DATASETS_PATH", str(tmp_path_factory.mktemp("minari")))
     yield
     mp.undo()
+
+
+@pytest.fixture(autouse=True)
+def restore_gymnasium_time_limit():
+    """
+    Importing rl_zoo3 (the zoo tests, the dataset builder) replaces gymnasium's TimeLimit process-wide by its
+    PatchedTimeLimit, which adds ``info["TimeLimit.truncated"]``; put gymnasium's own back after every test so
+    what a test sees does not depend on which tests ran before it.
+    """
+    yield
+    gym_patches = sys.modules.get("rl_zoo3.gym_patches")
+    if gym_patches is not None:
+        original = gym_patches.PatchedTimeLimit.__bases__[0]
+        gymnasium.wrappers.TimeLimit = original
+        gymnasium.wrappers.common.TimeLimit = original
+        gymnasium.envs.registration.TimeLimit = original
 
 
 @pytest.fixture

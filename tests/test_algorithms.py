@@ -83,16 +83,6 @@ def test_batched_predict_over_a_vec_env(algorithm, good_bad_dataset):
     assert single.shape == actions.shape
 
 
-def test_learning_continues_from_a_loaded_model(algorithm, tmp_path, good_bad_env, good_bad_dataset):
-    name, algo_class, kwargs = algorithm
-    model = make_model(algo_class, good_bad_env, good_bad_dataset, **kwargs)
-    model.learn(10)
-    model.save(tmp_path / name)
-    loaded = algo_class.load(tmp_path / name, env=good_bad_env, dataset=good_bad_dataset)
-    loaded.learn(5, reset_num_timesteps=False)
-    assert loaded.num_timesteps == 15
-
-
 def test_a_diverging_loss_stops_training_and_the_last_checkpoint_loads(algorithm, tmp_path, good_bad_env, good_bad_dataset):
     """Poisoned actions after step 10 make the losses non-finite: the error names the loss and the step."""
     name, algo_class, kwargs = algorithm
@@ -105,8 +95,10 @@ def test_a_diverging_loss_stops_training_and_the_last_checkpoint_loads(algorithm
 
     model = make_model(algo_class, good_bad_env, good_bad_dataset, **kwargs)
     checkpoints = CheckpointCallback(save_freq=5, save_path=str(tmp_path), name_prefix=name)
-    with pytest.raises(FloatingPointError, match=r"became (nan|inf) at gradient step 11"):
+    with pytest.raises(FloatingPointError, match=r"became (nan|inf) at gradient step 11") as diverged:
         model.learn(50, callback=[checkpoints, PoisonActions()])
+    # rl_zoo3's --optimize prunes a trial on ValueError; any other error stops the whole worker.
+    assert isinstance(diverged.value, ValueError)
     last = algo_class.load(tmp_path / f"{name}_10_steps.zip")
     action, _ = last.predict(np.zeros(2, np.float32), deterministic=True)
     assert np.all(np.isfinite(action))

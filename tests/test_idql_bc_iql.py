@@ -176,7 +176,8 @@ def test_unknown_selection_is_refused(good_bad_env, good_bad_dataset):
 @pytest.mark.parametrize("cls", ALGORITHMS)
 def test_actor_learning_rate_decays_and_losses_are_logged(tmp_path, good_bad_env, good_bad_dataset, cls):
     """The cosine decay reaches the actor only: the critics keep learning_rate."""
-    model = make_model(cls, good_bad_env, good_bad_dataset)
+    # A horizon of 20 gradient steps: the last of the 20 steps runs at 0.6% of learning_rate.
+    model = make_model(cls, good_bad_env, good_bad_dataset, actor_lr_decay_steps=20)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(20, log_interval=10)
     actor_learning_rate = model.actor.optimizer.param_groups[0]["lr"]

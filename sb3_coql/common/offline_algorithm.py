@@ -1,9 +1,15 @@
 """The offline training base every algorithm of the package shares: an SB3 ``OffPolicyAlgorithm`` whose
 ``learn`` runs gradient steps on a fixed dataset instead of collecting experience."""
 
+import io
+import json
 import math
+import os
 import sys
 import time
+import zipfile
+import zlib
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -28,12 +34,96 @@ from sb3_coql.common.policies import OfflinePolicy
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
 
 
-def cosine_decay(progress_remaining: float) -> float:
-    """Factor of the actor's learning rate: 1 at the start of training, 0 at its end (optax.cosine_decay_schedule)."""
-    return 0.5 * (1.0 + math.cos(math.pi * (1.0 - progress_remaining)))
+def cosine_decay(step: int, decay_steps: int) -> float:
+    """
+    Factor of the actor's learning rate after ``step`` gradient steps: 1 at step 0, 0 from ``decay_steps`` on
+    (``optax.cosine_decay_schedule``, which IQL and IDQL use).
+
+    It depends on the step count only, never on a ``learn`` call's ``total_timesteps``, so a run split into
+    several ``learn`` calls (or saved, loaded and resumed) decays exactly as one run does.
+    """
+    fraction = min(step, decay_steps) / decay_steps
+    return 0.5 * (1.0 + math.cos(math.pi * fraction))
+
 
 # IQL (Kostrikov et al. 2022) rescales locomotion rewards so that the dataset's returns span this range.
 IQL_RETURN_RANGE = 1000.0
+# Members every archive written by ``save`` holds (SB3's layout; the optimizers and generators come beside them).
+_SAVED_MODEL_MEMBERS = ("data", "policy.pth")
+_DAMAGED_MODEL_FIX = (
+    "load an earlier checkpoint (CheckpointCallback keeps one every save_freq steps) or save the model again; "
+    "if the file was copied or downloaded, copy it again."
+)
+
+
+class TrainingDivergedError(FloatingPointError, ValueError):
+    """
+    A loss became NaN or inf; the message names the loss and the gradient step.
+
+    It is also a ``ValueError`` so that hyperparameter searches that prune failed trials on ``ValueError``
+    (rl_zoo3's ``--optimize``) prune a diverging trial instead of stopping the whole worker.
+    """
+
+
+class ModelLoadError(ValueError):
+    """A saved model file that cannot be read; the message names the file, the problem and the fix."""
+
+
+def check_saved_model(path: str | os.PathLike[str] | io.BufferedIOBase) -> None:
+    """
+    Check that ``path`` is a complete, undamaged model archive before SB3 unpacks it, so a truncated or
+    corrupted file is reported as such instead of as a zip, JSON or torch traceback from deep inside ``load``.
+
+    A path that does not exist is left to SB3 (its ``FileNotFoundError`` is already clear); as in SB3, ``.zip``
+    may be left out of the path.
+
+    :param path: the file given to ``load`` / ``set_parameters``, or an open binary stream (left where it was)
+    :raises ModelLoadError: naming the file, what is wrong with it and the fix
+    """
+    if isinstance(path, (str, os.PathLike)):
+        file = Path(path)
+        if not file.exists() and Path(f"{file}.zip").exists():
+            file = Path(f"{file}.zip")
+        if not file.is_file():
+            return
+        _check_archive(file, str(file))
+    else:
+        start = path.tell()
+        try:
+            _check_archive(path, "the model stream")
+        finally:
+            path.seek(start)
+
+
+def _check_archive(file: Path | io.BufferedIOBase, name: str) -> None:
+    try:
+        with zipfile.ZipFile(file) as archive:
+            missing = [member for member in _SAVED_MODEL_MEMBERS if member not in archive.namelist()]
+            if missing:
+                # A truncated model can still open as a zip: the end of a torch file stored inside it is one too.
+                raise ModelLoadError(
+                    f"{name} lacks {missing} (the zip it opens as holds {archive.namelist()}): it is not a whole "
+                    "model written by save(); either it was cut short, e.g. by an interrupted save or copy, or it is "
+                    f"another kind of zip file. Fix: pass the .zip that model.save() or CheckpointCallback wrote; "
+                    f"{_DAMAGED_MODEL_FIX}"
+                )
+            damaged = archive.testzip()  # reads every member and compares its CRC-32
+            if damaged is not None:
+                raise ModelLoadError(
+                    f"{name} is corrupted: member '{damaged}' fails its CRC-32 check. Fix: {_DAMAGED_MODEL_FIX}"
+                )
+            json.loads(archive.read("data"))
+    except ModelLoadError:
+        raise
+    except zipfile.BadZipFile as error:
+        raise ModelLoadError(
+            f"{name} is not a complete zip archive ({error}): it was probably cut short, e.g. by an interrupted save "
+            f"or copy, which loses the table of contents a zip keeps at its end. Fix: {_DAMAGED_MODEL_FIX}"
+        ) from error
+    except (zlib.error, EOFError, OSError, ValueError) as error:  # damaged member data or headers; bad JSON
+        raise ModelLoadError(
+            f"{name} is corrupted: {type(error).__name__}: {error}. Fix: {_DAMAGED_MODEL_FIX}"
+        ) from error
 
 
 class OfflineAlgorithm(OffPolicyAlgorithm):
@@ -76,6 +166,9 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     # DiffusionBC) set them with ``_set_chunking``; the others learn and act one action at a time.
     chunk_size: int = 1
     n_action_steps: int = 1
+    # Cosine decay of the actor's learning rate (IQL, IDQL, DiffusionBC set it with ``_set_actor_lr_decay``).
+    actor_lr_decay: bool = False
+    actor_lr_decay_steps: int = 1_000_000
 
     def __init__(
         self,
@@ -241,13 +334,32 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     def _optimizers(self) -> list[th.optim.Optimizer]:
         return [recursive_getattr(self, name) for name in self._optimizer_names()]
 
+    def _set_actor_lr_decay(self, actor_lr_decay: bool, actor_lr_decay_steps: int) -> None:
+        """Store whether and over how many gradient steps the actor's learning rate decays (saved with the model)."""
+        if isinstance(actor_lr_decay_steps, bool) or not isinstance(actor_lr_decay_steps, (int, np.integer)):
+            raise TypeError(
+                f"actor_lr_decay_steps must be an int (a number of gradient steps), got {actor_lr_decay_steps!r}. "
+                "Fix: pass e.g. actor_lr_decay_steps=1_000_000, usually the total gradient steps of the run."
+            )
+        if actor_lr_decay_steps < 1:
+            raise ValueError(
+                f"actor_lr_decay_steps must be >= 1, got {actor_lr_decay_steps}. Fix: pass the number of gradient "
+                "steps over which the actor's learning rate falls to 0, or actor_lr_decay=False for no decay."
+            )
+        self.actor_lr_decay = actor_lr_decay
+        self.actor_lr_decay_steps = int(actor_lr_decay_steps)
+
     def _decay_actor_learning_rate(self) -> None:
         """
         Put the actor's optimizer on a cosine-decayed learning rate (IQL and IDQL decay only the actor),
         after ``_update_learning_rate`` has set every optimizer to ``lr_schedule``.
+
+        The decay runs over ``actor_lr_decay_steps`` gradient steps counted by ``num_timesteps`` (saved with the
+        model), as CORL's IQL decays over ``max_timesteps``: resuming a run continues the same curve.
         """
-        progress = self._current_progress_remaining
-        learning_rate = self.lr_schedule(progress) * cosine_decay(progress)
+        learning_rate = self.lr_schedule(self._current_progress_remaining) * cosine_decay(
+            self.num_timesteps, self.actor_lr_decay_steps
+        )
         update_learning_rate(self.actor.optimizer, learning_rate)
         self.logger.record("train/actor_learning_rate", learning_rate)
 
@@ -294,12 +406,30 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     ) -> SelfOfflineAlgorithm:
         """
         Load a model saved with ``save``; as SB3's ``load``, plus ``dataset`` to continue training on it.
+
+        :raises ModelLoadError: when the file is truncated or corrupted (naming the file and the damage)
         """
+        check_saved_model(path)
         model = super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
         model._restore_generator_states()
         if dataset is not None:
             model.set_dataset(dataset)
         return model
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | os.PathLike[str] | io.BufferedIOBase | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """
+        Load parameters (the policy and the optimizers) from a saved model or a ``get_parameters`` dict, as SB3's.
+
+        :raises ModelLoadError: when the file is truncated or corrupted (naming the file and the damage)
+        """
+        if not isinstance(load_path_or_dict, dict):
+            check_saved_model(load_path_or_dict)
+        super().set_parameters(load_path_or_dict, exact_match, device)
 
     def _set_chunking(self, chunk_size: int, n_action_steps: int | None) -> None:
         """Store H and k (saved with the model); k defaults to H."""
@@ -431,7 +561,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         step = self.num_timesteps + 1
         for name, value in losses.items():
             if not math.isfinite(value):
-                raise FloatingPointError(
+                raise TrainingDivergedError(
                     f"{type(self).__name__}: {name} became {value} at gradient step {step}. Training stopped; the "
                     "networks are already affected, so resume from the last good checkpoint (CheckpointCallback). "
                     "Fix: lower learning_rate, set max_grad_norm where the algorithm has it, or rescale rewards "

@@ -47,7 +47,10 @@ class DiffusionBC(OfflineAlgorithm):
     :param batch_size: Minibatch size for each gradient update
     :param n_diffusion_steps: number of diffusion steps T
     :param beta_schedule: noise schedule: "vp" (Diffusion-QL, IDQL), "linear" (DDPM) or "cosine" (Improved DDPM)
-    :param actor_lr_decay: multiply the learning rate by a cosine decay from 1 to 0 over each ``learn`` call, as IDQL
+    :param actor_lr_decay: multiply the learning rate by a cosine decay from 1 to 0, as IDQL
+    :param actor_lr_decay_steps: the gradient steps (``num_timesteps``, over every ``learn`` call) after which
+        the decayed rate reaches 0 and stays there; set it to the run's total steps (IDQL's jaxrl5 learner:
+        2,000,000)
     :param chunk_size: H, the number of consecutive actions the policy denoises as one chunk (Section 4.3),
         cloned from length-H windows inside the dataset's episodes; 1 is single actions
     :param n_action_steps: k <= H, how many actions of each chosen chunk ``predict`` executes, one per call,
@@ -75,6 +78,7 @@ class DiffusionBC(OfflineAlgorithm):
         n_diffusion_steps: int = 5,
         beta_schedule: BetaScheduleName = "vp",
         actor_lr_decay: bool = True,
+        actor_lr_decay_steps: int = 2_000_000,
         chunk_size: int = 1,
         n_action_steps: int | None = None,
         normalize_observations: bool = True,
@@ -101,7 +105,7 @@ class DiffusionBC(OfflineAlgorithm):
         )
         self.n_diffusion_steps = n_diffusion_steps
         self.beta_schedule = beta_schedule
-        self.actor_lr_decay = actor_lr_decay
+        self._set_actor_lr_decay(actor_lr_decay, actor_lr_decay_steps)
         self._set_chunking(chunk_size, n_action_steps)
         if _init_setup_model:
             self._setup_model()

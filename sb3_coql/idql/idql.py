@@ -50,8 +50,11 @@ class IDQL(OfflineAlgorithm):
     :param selection: how ``predict`` picks among the candidates: "expectile" (IDQL's importance weights),
         "softmax" (exp(``selection_temperature`` Q)) or "argmax"
     :param selection_temperature: inverse temperature of the softmax over Q (``selection="softmax"`` only)
-    :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0 over each
-        ``learn`` call, as IDQL; the critics keep ``learning_rate``
+    :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0, as IDQL; the
+        critics keep ``learning_rate``
+    :param actor_lr_decay_steps: the gradient steps (``num_timesteps``, over every ``learn`` call) after which
+        the decayed rate reaches 0 and stays there; set it to the run's total steps (IDQL's jaxrl5 learner:
+        2,000,000)
     :param chunk_size: H, the number of consecutive actions the policy denoises and the critics score as one
         chunk (Section 4.3); the critic learns from H-step windows with the H-step backup of Eq. 12. 1 is
         single actions
@@ -89,6 +92,7 @@ class IDQL(OfflineAlgorithm):
         selection: SelectionName = "expectile",
         selection_temperature: float = 1.0,
         actor_lr_decay: bool = True,
+        actor_lr_decay_steps: int = 2_000_000,
         chunk_size: int = 1,
         n_action_steps: int | None = None,
         normalize_observations: bool = True,
@@ -127,7 +131,7 @@ class IDQL(OfflineAlgorithm):
         self.n_action_samples = n_action_samples
         self.selection = selection
         self.selection_temperature = selection_temperature
-        self.actor_lr_decay = actor_lr_decay
+        self._set_actor_lr_decay(actor_lr_decay, actor_lr_decay_steps)
         self._set_chunking(chunk_size, n_action_steps)
         if _init_setup_model:
             self._setup_model()

@@ -52,8 +52,10 @@ class IQL(OfflineAlgorithm):
     :param temperature: beta, the inverse temperature of the advantage weights (Eq. 8; IQL: 3 on
         locomotion, 10 on AntMaze)
     :param max_weight: clip of the advantage weights, for stability (IQL uses 100)
-    :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0 over each
-        ``learn`` call, as IQL; the critics keep ``learning_rate``
+    :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0, as IQL; the
+        critics keep ``learning_rate``
+    :param actor_lr_decay_steps: the gradient steps (``num_timesteps``, over every ``learn`` call) after which
+        the decayed rate reaches 0 and stays there; set it to the run's total steps (IQL: 1,000,000)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
     :param reward_scale: every reward becomes ``reward_scale * r + reward_bias`` for training
     :param reward_bias: see ``reward_scale`` (IQL uses -1 on AntMaze)
@@ -83,6 +85,7 @@ class IQL(OfflineAlgorithm):
         temperature: float = 3.0,
         max_weight: float = 100.0,
         actor_lr_decay: bool = True,
+        actor_lr_decay_steps: int = 1_000_000,
         normalize_observations: bool = True,
         reward_scale: float = 1.0,
         reward_bias: float = 0.0,
@@ -116,7 +119,7 @@ class IQL(OfflineAlgorithm):
         self.expectile = expectile
         self.temperature = temperature
         self.max_weight = max_weight
-        self.actor_lr_decay = actor_lr_decay
+        self._set_actor_lr_decay(actor_lr_decay, actor_lr_decay_steps)
         if _init_setup_model:
             self._setup_model()
 
