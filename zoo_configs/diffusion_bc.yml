@@ -3,6 +3,8 @@
 
 sb3_coql/Navigation-v0:
   n_timesteps: 10000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 10000
   policy: MlpPolicy
   dataset: navigation/noisy-v0
   # Same budget and learning rate as CoQL's entry.
@@ -11,6 +13,8 @@ sb3_coql/Navigation-v0:
 sb3_coql/Bandit-v0:
   # Same budget, learning rate and T as CoQL's bandit entry.
   n_timesteps: 10000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 10000
   policy: MlpPolicy
   dataset: bandit/gaussian-v0
   learning_rate: 0.001
@@ -18,6 +22,8 @@ sb3_coql/Bandit-v0:
 
 Hopper-v5: &bc
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: mujoco/hopper/medium-expert-v0
   learning_rate: 0.0003

@@ -4,6 +4,8 @@
 
 sb3_coql/Navigation-v0:
   n_timesteps: 10000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 10000
   policy: MlpPolicy
   dataset: navigation/noisy-v0
   # Same budget and learning rate as CoQL's entry, so the comparison differs only in the policy update.
@@ -12,6 +14,8 @@ sb3_coql/Navigation-v0:
 sb3_coql/Bandit-v0:
   # Same budget, learning rate and T as CoQL's bandit entry.
   n_timesteps: 10000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 10000
   policy: MlpPolicy
   dataset: bandit/gaussian-v0
   learning_rate: 0.001
@@ -20,6 +24,8 @@ sb3_coql/Bandit-v0:
 # Locomotion: lr 3e-4, 1M gradient steps (IQL's budget), expectile 0.7, IQL's reward scaling.
 Hopper-v5: &offline_default
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: mujoco/hopper/medium-expert-v0
   learning_rate: 0.0003
@@ -36,6 +42,8 @@ Walker2d-v5:
 
 AdroitHandPen-v1:
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: D4RL/pen/human-v2
   learning_rate: 0.0003
@@ -43,6 +51,8 @@ AdroitHandPen-v1:
 
 FrankaKitchen-v1:
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: D4RL/kitchen/mixed-v2
   learning_rate: 0.0003

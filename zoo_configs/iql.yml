@@ -4,6 +4,8 @@
 
 sb3_coql/Navigation-v0:
   n_timesteps: 10000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 10000
   policy: MlpPolicy
   dataset: navigation/noisy-v0
   # Same budget and learning rate as CoQL's entry.
@@ -12,6 +14,8 @@ sb3_coql/Navigation-v0:
 sb3_coql/Bandit-v0:
   # Same budget and learning rate as CoQL's bandit entry.
   n_timesteps: 10000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 10000
   policy: MlpPolicy
   dataset: bandit/gaussian-v0
   learning_rate: 0.001
@@ -19,6 +23,8 @@ sb3_coql/Bandit-v0:
 # Locomotion: tau 0.7, beta 3, rewards scaled by 1000 / (max - min episode return).
 Hopper-v5: &locomotion
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: mujoco/hopper/medium-expert-v0
   learning_rate: 0.0003
@@ -37,6 +43,8 @@ Walker2d-v5:
 # Adroit and Kitchen: tau 0.7, beta 0.5 (IQL also puts dropout 0.1 in the policy there, which IQLPolicy does not have).
 AdroitHandPen-v1:
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: D4RL/pen/human-v2
   learning_rate: 0.0003
@@ -45,6 +53,8 @@ AdroitHandPen-v1:
 
 FrankaKitchen-v1:
   n_timesteps: 1000000
+  # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
+  actor_lr_decay_steps: 1000000
   policy: MlpPolicy
   dataset: D4RL/kitchen/mixed-v2
   learning_rate: 0.0003
