@@ -1,6 +1,8 @@
 """Tests of ``load_offline_data``: every source gives the same checked data, and bad data fails with a clear DatasetError."""
 
 import hashlib
+import itertools
+import tempfile
 import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -11,8 +13,10 @@ import h5py
 import minari
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from minari.data_collector.episode_buffer import EpisodeBuffer
+from minari.storage import get_dataset_path
 
 from sb3_coql.common.datasets import ACTION_BOUND_TOLERANCE, check_spaces, load_offline_data
 from sb3_coql.common.offline_data import DatasetError, OfflineData
@@ -42,7 +46,10 @@ class _Walker(gym.Env):
         self._position += float(action[0])
         self._step += 1
         reached = self._position >= GOAL
-        return self._observation(), -abs(GOAL - self._position), reached, False, {"is_success": reached}
+        # The time limit is the env's own, not gymnasium's TimeLimit: importing rl_zoo3 (sb3_coql.zoo) patches
+        # that wrapper to add an info key on the last step only, which Minari cannot record.
+        timed_out = self._step >= MAX_STEPS and not reached
+        return self._observation(), -abs(GOAL - self._position), reached, timed_out, {"is_success": reached}
 
     def _observation(self) -> np.ndarray:
         return np.array([self._position, self._step], dtype=np.float32)
@@ -66,7 +73,7 @@ def _create(collector: minari.DataCollector, dataset_id: str) -> minari.MinariDa
 
 def _walker_dataset(dataset_id: str = "test/walker-v0") -> minari.MinariDataset:
     """Even episodes walk to the goal (termination), odd ones walk away (truncation), the last is unfinished."""
-    collector = minari.DataCollector(gym.wrappers.TimeLimit(_Walker(), MAX_STEPS), record_infos=True)
+    collector = minari.DataCollector(_Walker(), record_infos=True)
     for episode in range(N_EPISODES):
         collector.reset(seed=episode)
         action = np.array([1.0 if episode % 2 == 0 else -0.5], dtype=np.float32)
@@ -463,6 +470,218 @@ def test_minari_episode_without_transitions_is_refused() -> None:
         load_offline_data(minari.load_dataset("test/hollow-v0"))
 
 
+# --- the same checks on every source ------------------------------------------------------------
+
+SOURCE_KINDS = ("dict", "npz", "hdf5", "minari-dataset", "minari-id")
+FLAT_KINDS = ("dict", "npz", "hdf5")  # what only the D4RL layout can get wrong (keys, lengths, flags, dtypes)
+MINARI_KINDS = ("minari-dataset", "minari-id")
+_case_ids = itertools.count()
+
+
+def _matrix_arrays(n: int = 10) -> dict[str, np.ndarray]:
+    """Two episodes (a terminal one of 5 steps, then an unfinished one) with next_observations, so Minari holds them too."""
+    arrays = _valid_arrays(n)
+    observations = arrays["observations"].astype(np.float32)
+    next_observations = np.roll(observations, -1, axis=0)
+    next_observations[n // 2] = observations[n // 2]  # terminal: placeholder
+    next_observations[-1] = observations[-1] + 1.0
+    return {**arrays, "observations": observations, "next_observations": next_observations,
+            "actions": arrays["actions"].astype(np.float32)}
+
+
+def _box_for(array: np.ndarray) -> gym.spaces.Box:
+    """The widest Box of the array's row shape and dtype: Minari then stores whatever the case put in."""
+    if array.dtype == np.uint8:
+        return gym.spaces.Box(0, 255, array.shape[1:], np.uint8)
+    if array.dtype.kind in "iu":
+        info = np.iinfo(array.dtype)
+        return gym.spaces.Box(info.min, info.max, array.shape[1:], array.dtype)
+    return gym.spaces.Box(-np.inf, np.inf, array.shape[1:], array.dtype)
+
+
+def _minari_from_flat(
+    arrays: Mapping[str, np.ndarray], action_space: gym.spaces.Space | None = None
+) -> minari.MinariDataset:
+    """Write flat D4RL arrays as a stored Minari dataset: one episode per run of rows up to a terminal or timeout."""
+    ends = np.asarray(arrays["terminals"], bool) | np.asarray(arrays["timeouts"], bool)
+    ends[-1] = True
+    starts = np.r_[0, np.flatnonzero(ends)[:-1] + 1]
+    episodes = []
+    for index, (start, stop) in enumerate(zip(starts, np.flatnonzero(ends) + 1)):
+        rows = slice(start, stop)
+        last = arrays.get("next_observations", arrays["observations"])[stop - 1 : stop]
+        observations = np.concatenate([arrays["observations"][rows], last])
+        episodes.append(EpisodeBuffer(
+            id=index, observations=observations, actions=arrays["actions"][rows], rewards=arrays["rewards"][rows],
+            terminations=np.asarray(arrays["terminals"][rows], bool), truncations=np.asarray(arrays["timeouts"][rows], bool),
+        ))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari warns about every metadata field left out
+        return minari.create_dataset_from_buffers(
+            f"test/case{next(_case_ids)}-v0", episodes, algorithm_name="test",
+            observation_space=_box_for(np.asarray(arrays["observations"])),
+            action_space=action_space or _box_for(np.asarray(arrays["actions"])),
+        )
+
+
+def _as_source(kind: str, arrays: Mapping[str, Any], folder: Path, **minari_spaces: gym.spaces.Space) -> tuple[Any, str]:
+    """The same data as the ``dataset=`` of one loading path, and how its error messages name it."""
+    if kind == "dict":
+        return arrays, "dict dataset"
+    if kind == "npz":
+        np.savez(folder / "data.npz", **arrays)
+        return folder / "data.npz", str(folder / "data.npz")
+    if kind == "hdf5":
+        return _write_hdf5(folder / "data.hdf5", arrays), str(folder / "data.hdf5")
+    dataset = _minari_from_flat(arrays, **minari_spaces)
+    return (dataset, dataset.id) if kind == "minari-dataset" else (dataset.id, dataset.id)
+
+
+def _on_disk(kind: str, source: Any, folder: Path) -> str:
+    """A digest of everything the source keeps: the arrays of a dict, the files of the others."""
+    if kind == "dict":
+        return _digest_arrays(source)
+    if kind in MINARI_KINDS:
+        return _digest_files(get_dataset_path(source if isinstance(source, str) else source.id))
+    return _digest_files(folder)
+
+
+def _set_rows(key: str, rows: list[int], value: float, column: int = 0) -> Callable[[dict], dict]:
+    def change(arrays: dict) -> dict:
+        array = arrays[key].copy()
+        for row in rows:
+            array[(row, column) if array.ndim > 1 else row] = value
+        return {**arrays, key: array}
+
+    return change
+
+
+def _replace(**values: Any) -> Callable[[dict], dict]:
+    return lambda arrays: {**arrays, **{key: value(arrays[key]) if callable(value) else value for key, value in values.items()}}
+
+
+def _without(key: str) -> Callable[[dict], dict]:
+    return lambda arrays: {k: v for k, v in arrays.items() if k != key}
+
+
+def _only_truncated_ends(arrays: dict) -> dict:
+    """Every row is a one-step timeout and there are no next_observations: no transition has an s_{i+1}."""
+    arrays = _without("next_observations")(arrays)
+    return {**arrays, "terminals": np.zeros(10, bool), "timeouts": np.ones(10, bool)}
+
+
+MATRIX_CASES = [
+    # (id, corruption of _matrix_arrays, env spaces, words the error must contain, loading paths)
+    ("obs-shape", None, {"observation_space": gym.spaces.Box(-1.0, 1.0, (5,))},
+     ["observations have shape (2,)", "observation space has shape (5,)"], SOURCE_KINDS),
+    ("action-shape", None, {"action_space": gym.spaces.Box(-1.0, 1.0, (3,))},
+     ["actions have shape (1,)", "action space has shape (3,)"], SOURCE_KINDS),
+    ("action-bounds", _set_rows("actions", [6, 2], -3.0), {"action_space": ACTION_SPACE},
+     ["2 action values", "first in row 2", "worst is -3", "bounds [-1, 1]"], SOURCE_KINDS),
+    ("nan-observations", _set_rows("observations", [6, 4], np.nan, column=1), {},
+     ["'observations'", "2 NaN/inf", "row 4"], SOURCE_KINDS),
+    ("inf-actions", _set_rows("actions", [8, 3], np.inf), {}, ["'actions'", "2 NaN/inf", "row 3"], SOURCE_KINDS),
+    ("nan-rewards", _set_rows("rewards", [5], np.nan), {}, ["'rewards'", "1 NaN/inf", "row 5"], SOURCE_KINDS),
+    ("big-int-observations", _replace(observations=np.full((10, 2), 2**40 + 1), next_observations=np.full((10, 2), 2**40 + 1)), {},
+     ["'observations'", "float32 cannot store"], SOURCE_KINDS),
+    ("image-observations", _replace(observations=np.zeros((10, 4, 4, 3), np.uint8), next_observations=np.zeros((10, 4, 4, 3), np.uint8)),
+     {}, ["images of shape (4, 4, 3)", "CNN policy"], SOURCE_KINDS),
+    ("discrete-env-actions", None, {"action_space": gym.spaces.Discrete(3)}, ["Discrete(3)", "continuous Box"], SOURCE_KINDS),
+    ("empty", lambda arrays: {k: v[:0] for k, v in arrays.items()}, {}, ["0 transitions"], FLAT_KINDS),
+    ("no-transitions-left", _only_truncated_ends, {}, ["0 transitions are left", "next_observations"], FLAT_KINDS),
+    ("missing-key", _without("timeouts"), {}, ["missing required keys ['timeouts']"], FLAT_KINDS),
+    ("lengths", _replace(rewards=lambda a: a[:7]), {}, ["different lengths", "'rewards': 7"], FLAT_KINDS),
+    ("nan-terminals", _replace(terminals=lambda a: np.where(np.arange(10) == 2, np.nan, a)), {},
+     ["'terminals'", "1 NaN/inf", "row 2"], FLAT_KINDS),
+    ("string-rewards", _replace(rewards=np.array([b"1.0"] * 10)), {}, ["'rewards'", "|S3", "not real-valued"], FLAT_KINDS),
+    ("complex-actions", _replace(actions=lambda a: a.astype(np.complex64)), {}, ["'actions'", "complex64"], FLAT_KINDS),
+    ("scalar-observations", _replace(observations=np.zeros(10), next_observations=np.zeros(10)), {},
+     ["'observations'", "(n, 1)"], FLAT_KINDS),
+]
+
+
+@pytest.mark.parametrize(
+    ("kind", "corrupt", "spaces", "words"),
+    [pytest.param(kind, *case[1:4], id=f"{case[0]}-{kind}") for case in MATRIX_CASES for kind in case[4]],
+)
+def test_bad_data_is_refused_on_every_loading_path(
+    kind: str, corrupt: Callable | None, spaces: dict, words: list[str], tmp_path: Path
+) -> None:
+    arrays = corrupt(_matrix_arrays()) if corrupt else _matrix_arrays()
+    source, name = _as_source(kind, arrays, tmp_path)
+    before = _on_disk(kind, source, tmp_path)
+    with pytest.raises(DatasetError) as error:
+        load_offline_data(source, **spaces)
+    message = str(error.value)
+    assert "Fix:" in message
+    assert message.startswith(f"{name}: ")
+    for word in words:
+        assert word in message
+    assert _on_disk(kind, source, tmp_path) == before
+
+
+@pytest.mark.parametrize("kind", SOURCE_KINDS)
+def test_safe_dtypes_are_converted_on_every_loading_path(kind: str, tmp_path: Path) -> None:
+    """float64 and small integers become float32, 0/1 integers become flags: the same data from every source."""
+    expected = load_offline_data(_matrix_arrays(), OBS_SPACE, ACTION_SPACE)
+    arrays = _matrix_arrays()
+    arrays = {**arrays, "actions": arrays["actions"].astype(np.float64), "rewards": arrays["rewards"].astype(np.float64)}
+    integers = {**arrays, "observations": np.arange(20).reshape(10, 2), "next_observations": np.arange(20).reshape(10, 2) + 2}
+    source, _ = _as_source(kind, arrays, tmp_path)
+    _assert_same(load_offline_data(source, OBS_SPACE, ACTION_SPACE), expected)
+    (tmp_path / "integers").mkdir()
+    source, _ = _as_source(kind, integers, tmp_path / "integers")
+    data = load_offline_data(source, OBS_SPACE, ACTION_SPACE)
+    _assert_consistent(data, OBS_SPACE, ACTION_SPACE)
+    np.testing.assert_array_equal(data.observations, integers["observations"].astype(np.float32))
+
+
+@pytest.mark.parametrize("kind", MINARI_KINDS)
+def test_minari_specific_problems_are_refused(kind: str) -> None:
+    """What only a Minari dataset can get wrong: its own action space, no episodes, an episode with no steps."""
+    discrete = _minari_from_flat(
+        {**_matrix_arrays(), "actions": np.zeros(10, np.int64)}, action_space=gym.spaces.Discrete(3)
+    )
+    hollow = _pendulum_dataset(f"test/hollow{kind}-v0")
+    # Minari cannot write an episode with no steps, so empty one on disk as a damaged dataset would be.
+    with h5py.File(Path(hollow.storage.data_path) / "main_data.hdf5", "a") as file:
+        episode = file["episode_1"]
+        first_obs = episode["observations"][:1]
+        for key in ("observations", "actions", "rewards", "terminations", "truncations"):
+            data = episode[key][()]
+            del episode[key]
+            episode[key] = first_obs if key == "observations" else data[:0]
+    # Found by the property test: Minari stores an episode whose flags are shorter than its steps.
+    arrays = _matrix_arrays()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        short_flags = minari.create_dataset_from_buffers(
+            f"test/case{next(_case_ids)}-v0",
+            [EpisodeBuffer(
+                id=0, observations=np.concatenate([arrays["observations"], arrays["observations"][:1]]),
+                actions=arrays["actions"], rewards=arrays["rewards"],
+                terminations=np.zeros(1, bool), truncations=np.zeros(10, bool),
+            )],
+            algorithm_name="test", observation_space=OBS_SPACE, action_space=_box_for(arrays["actions"]),
+        )
+    cases = [
+        (discrete, ["Discrete(3)", "continuous Box"]),
+        (hollow, ["episode 1 has no transitions", "filter_episodes"]),
+        (short_flags, ["episode 0 has 10 steps", "'terminations': (1,)"]),
+    ]
+    for dataset, words in cases:
+        source = minari.load_dataset(dataset.id) if kind == "minari-dataset" else dataset.id
+        with pytest.raises(DatasetError) as error:
+            load_offline_data(source)
+        assert str(error.value).startswith(f"{dataset.id}: ") and "Fix:" in str(error.value)
+        for word in words:
+            assert word in str(error.value)
+    if kind == "minari-dataset":
+        no_episodes = _minari_from_flat(_matrix_arrays()).filter_episodes(lambda episode: False)
+        with pytest.raises(DatasetError, match="has no episodes"):
+            load_offline_data(no_episodes)
+
+
 # --- property test ------------------------------------------------------------------------------
 
 OBS_DIM, ACTION_DIM = 3, 2
@@ -492,6 +711,13 @@ CORRUPTIONS: dict[str, Callable[[np.ndarray, np.random.Generator], Any]] = {
 }
 
 
+PROPERTY_KINDS = SOURCE_KINDS
+# Corruptions a Minari dataset can store (numbers and shapes; Minari's writer refuses strings, objects, scalars).
+MINARI_STORABLE_CORRUPTIONS = [
+    "shorten", "lengthen", "nan", "inf", "huge", "out-of-bounds", "extra-dim", "int", "bool", "float16", "delete",
+]
+
+
 def _at_random(array: np.ndarray, rng: np.random.Generator, value: float) -> np.ndarray:
     if array.size:
         array.flat[rng.integers(array.size)] = value
@@ -511,26 +737,46 @@ def malformed_datasets(draw: st.DrawFn) -> tuple[dict[str, Any], tuple]:
     }
     if draw(st.booleans()):
         arrays["next_observations"] = rng.normal(size=(n, OBS_DIM))
+    # Drawn with the seeded rng, not by hypothesis, so that every loading path is drawn equally often.
+    kind = PROPERTY_KINDS[int(rng.integers(len(PROPERTY_KINDS)))]
     # Each key is corrupted at most once, so every corruption starts from a well-formed array.
+    corruptions = MINARI_STORABLE_CORRUPTIONS if kind in MINARI_KINDS else sorted(CORRUPTIONS)
     for key in draw(st.lists(st.sampled_from(sorted(arrays)), max_size=3, unique=True)):
-        changed = CORRUPTIONS[draw(st.sampled_from(sorted(CORRUPTIONS)))](arrays[key], rng)
+        changed = CORRUPTIONS[draw(st.sampled_from(corruptions))](arrays[key], rng)
         if changed is None:
             del arrays[key]
         else:
             arrays[key] = changed
     spaces = PROPERTY_SPACES if draw(st.booleans()) else (None, None)
-    return arrays, spaces
+    return arrays, spaces, kind
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def _written(kind: str, arrays: dict[str, Any], folder: Path) -> Any:
+    """The malformed arrays as a ``kind`` source, or None when that format cannot even store them (e.g. hdf5 and
+    ragged lists, Minari and arrays of different lengths): the writer refuses, so no loader ever sees them."""
+    if kind == "dict":
+        return arrays
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return _as_source(kind, arrays, folder)[0]
+    except Exception:  # noqa: BLE001  (whatever numpy, h5py or Minari raise on data they cannot write)
+        return None
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(malformed_datasets())
-def test_malformed_data_gives_consistent_data_or_dataset_error(case: tuple[dict[str, Any], tuple]) -> None:
-    arrays, spaces = case
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # numpy warnings count as failures too: checks must not leak them
-        try:
-            data = load_offline_data(arrays, *spaces)
-        except DatasetError as error:
-            assert "Fix:" in str(error)
-            return
+def test_malformed_data_gives_consistent_data_or_dataset_error(case: tuple[dict[str, Any], tuple, str]) -> None:
+    """On every loading path: the data loads consistent, or a DatasetError says why; never another exception."""
+    arrays, spaces, kind = case
+    with tempfile.TemporaryDirectory() as folder:
+        source = _written(kind, arrays, Path(folder))
+        event(f"{kind}: {'written' if source is not None else 'not storable, dict instead'}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # numpy warnings count as failures too: checks must not leak them
+            try:
+                data = load_offline_data(arrays if source is None else source, *spaces)
+            except DatasetError as error:
+                assert "Fix:" in str(error)
+                return
     _assert_consistent(data, *spaces)

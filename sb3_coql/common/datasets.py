@@ -15,6 +15,7 @@ import numpy as np
 from minari.storage import get_dataset_path
 
 from sb3_coql.common.offline_data import DatasetError, OfflineData
+from sb3_coql.datasets.d4rl import with_flat_observations
 from sb3_coql.datasets.registry import build_dataset, list_buildable_datasets
 
 # D4RL layout, shared by hdf5, npz and dict sources.
@@ -103,9 +104,9 @@ def load_offline_data(
     :return: the transitions, grouped in episodes
     :raises DatasetError: naming the problem and the fix, for any data or space that cannot be used as given
     """
-    check_spaces(observation_space, action_space)
     source = _describe(dataset)
     try:
+        check_spaces(observation_space, action_space)
         data = _load(dataset)
         _check_against_spaces(data, observation_space, action_space)
     except DatasetError as error:
@@ -157,18 +158,30 @@ def _from_minari_id(dataset_id: str) -> OfflineData:
     if built is not None:
         return _from_minari(built)
     root = get_dataset_path()
+    if dataset_id.startswith("sb3coql/"):
+        # Made by sb3-coql's D4RL-style builder: nothing to download, build it here or copy it from where it was built.
+        fix = (
+            "Fix: build it with `python -m sb3_coql.datasets build --env <EnvId> --expert-policy <policy.zip>` "
+            "(see README, 'Building D4RL-style datasets'), or set MINARI_DATASETS_PATH to the folder it was built into"
+        )
+    else:
+        fix = (
+            f"Fix: on a machine with internet run `minari download {dataset_id}`, then copy the folder "
+            f"'{dataset_id}' from its Minari datasets folder into {root}, or set MINARI_DATASETS_PATH to a folder "
+            "that holds it"
+        )
     raise DatasetError(
         f"'{dataset_id}' is neither stored locally nor buildable by sb3-coql. Minari looked in {root} "
-        "(MINARI_DATASETS_PATH, else ~/.minari/datasets). "
-        f"Fix: on a machine with internet run `minari download {dataset_id}`, then copy the folder "
-        f"'{dataset_id}' from its Minari datasets folder into {root}, or set MINARI_DATASETS_PATH to a folder "
-        f"that holds it. Stored locally: {sorted(minari.list_local_datasets()) or 'none'}. "
+        f"(MINARI_DATASETS_PATH, else ~/.minari/datasets). {fix}. "
+        f"Stored locally: {sorted(minari.list_local_datasets()) or 'none'}. "
         f"Buildable by sb3-coql: {list_buildable_datasets() or 'none'}."
     )
 
 
 def _from_minari(dataset: minari.MinariDataset) -> OfflineData:
     """Flatten the episodes into the D4RL layout (with ``next_observations``) and load that."""
+    # D4RL/kitchen (and other goal-conditioned data) store dict observations: read them flattened (sb3_coql.datasets.d4rl).
+    dataset = with_flat_observations(dataset)
     check_spaces(dataset.observation_space, dataset.action_space)
     columns: dict[str, list[np.ndarray]] = {key: [] for key in (*_REQUIRED_KEYS, _NEXT_OBS_KEY)}
     successes: list[bool | None] = []
@@ -185,8 +198,20 @@ def _from_minari(dataset: minari.MinariDataset) -> OfflineData:
                 f"episode {episode.id} has {len(observations)} observations for {n_steps} steps; Minari stores "
                 "steps + 1 (the reset observation first). Fix: rebuild the dataset with minari.DataCollector."
             )
-        terminations = _to_flags(f"terminations of episode {episode.id}", np.asarray(episode.terminations))
-        truncations = _to_flags(f"truncations of episode {episode.id}", np.asarray(episode.truncations))
+        per_step = {
+            "actions": np.asarray(episode.actions),
+            "rewards": np.asarray(episode.rewards),
+            "terminations": np.asarray(episode.terminations),
+            "truncations": np.asarray(episode.truncations),
+        }
+        wrong_lengths = {key: array.shape[:1] for key, array in per_step.items() if array.shape[:1] != (n_steps,)}
+        if wrong_lengths:
+            raise DatasetError(
+                f"episode {episode.id} has {n_steps} steps, but the leading dimension of {wrong_lengths} does not "
+                "match (one entry per step). Fix: rebuild the dataset with minari.DataCollector."
+            )
+        terminations = _to_flags(f"terminations of episode {episode.id}", per_step["terminations"])
+        truncations = _to_flags(f"truncations of episode {episode.id}", per_step["truncations"])
         ends_early = terminations[:-1] | truncations[:-1]
         if ends_early.any():
             raise DatasetError(
@@ -197,15 +222,22 @@ def _from_minari(dataset: minari.MinariDataset) -> OfflineData:
         truncations[-1] |= not terminations[-1]
         columns["observations"].append(observations[:-1])
         columns[_NEXT_OBS_KEY].append(observations[1:])
-        columns["actions"].append(np.asarray(episode.actions))
-        columns["rewards"].append(np.asarray(episode.rewards))
+        columns["actions"].append(per_step["actions"])
+        columns["rewards"].append(per_step["rewards"])
         columns["terminals"].append(terminations)
         columns["timeouts"].append(truncations)
         is_success = episode.infos.get("is_success") if isinstance(episode.infos, Mapping) else None
         successes.append(None if is_success is None else bool(np.asarray(is_success)[-1]))
     if not successes:
         raise DatasetError(f"{dataset.id} has no episodes. Fix: collect some episodes into it first.")
-    data = _from_flat({key: np.concatenate(parts) for key, parts in columns.items()})
+    try:
+        flat = {key: np.concatenate(parts) for key, parts in columns.items()}
+    except ValueError as error:  # episodes whose rows differ in shape
+        raise DatasetError(
+            f"the episodes of {dataset.id} cannot be joined ({error}). Fix: store every episode with the rows its "
+            "observation and action spaces give (rebuild the dataset with minari.DataCollector)."
+        ) from None
+    data = _from_flat(flat)
     has_successes = all(success is not None for success in successes)
     return dataclasses.replace(
         data,
