@@ -456,16 +456,20 @@ def test_bad_files_are_refused(tmp_path: Path) -> None:
     assert _digest_files(tmp_path) == before
 
 
-def test_minari_episode_without_transitions_is_refused() -> None:
-    dataset = _pendulum_dataset("test/hollow-v0")
-    # Minari cannot write an episode with no steps, so empty one on disk as a damaged dataset would be.
+def _empty_episode_on_disk(dataset: minari.MinariDataset, episode_index: int) -> None:
+    """Leave one episode with its reset observation and no steps, as a damaged dataset would be (Minari cannot write one)."""
     with h5py.File(Path(dataset.storage.data_path) / "main_data.hdf5", "a") as file:
-        episode = file["episode_0"]
+        episode = file[f"episode_{episode_index}"]
         first_obs = episode["observations"][:1]
         for key in ("observations", "actions", "rewards", "terminations", "truncations"):
             data = episode[key][()]
             del episode[key]
             episode[key] = first_obs if key == "observations" else data[:0]
+
+
+def test_minari_episode_without_transitions_is_refused() -> None:
+    dataset = _pendulum_dataset("test/hollow-v0")
+    _empty_episode_on_disk(dataset, 0)
     with pytest.raises(DatasetError, match="episode 0 has no transitions"):
         load_offline_data(minari.load_dataset("test/hollow-v0"))
 
@@ -643,14 +647,7 @@ def test_minari_specific_problems_are_refused(kind: str) -> None:
         {**_matrix_arrays(), "actions": np.zeros(10, np.int64)}, action_space=gym.spaces.Discrete(3)
     )
     hollow = _pendulum_dataset(f"test/hollow{kind}-v0")
-    # Minari cannot write an episode with no steps, so empty one on disk as a damaged dataset would be.
-    with h5py.File(Path(hollow.storage.data_path) / "main_data.hdf5", "a") as file:
-        episode = file["episode_1"]
-        first_obs = episode["observations"][:1]
-        for key in ("observations", "actions", "rewards", "terminations", "truncations"):
-            data = episode[key][()]
-            del episode[key]
-            episode[key] = first_obs if key == "observations" else data[:0]
+    _empty_episode_on_disk(hollow, 1)
     # Found by the property test: Minari stores an episode whose flags are shorter than its steps.
     arrays = _matrix_arrays()
     with warnings.catch_warnings():
