@@ -8,7 +8,7 @@ import torch as th
 from sb3_coql.diffusion_ql import DiffusionQL
 from sb3_coql.diffusion_ql.diffusion_ql import max_q_backup
 from sb3_coql.edp import EDP
-from sb3_coql.edp.policies import ddim_sample
+
 from tests.good_bad import SMALL_NETWORKS, fraction_good
 
 TD3BC = {"policy_improvement": "td3bc"}
@@ -94,7 +94,7 @@ def test_ddim_recovers_the_action_an_exact_denoiser_implies(good_bad_env, good_b
     def exact_denoiser(noisy, t, _features):
         return (noisy - schedule.sqrt_alphas_cumprod[t, None] * clean) / schedule.sqrt_one_minus_alphas_cumprod[t, None]
 
-    sampled = ddim_sample(schedule, exact_denoiser, th.zeros(6, 2), 2, n_sampling_steps=7)
+    sampled = schedule.ddim_sample(exact_denoiser, th.zeros(6, 2), 2, n_inference_steps=7)
     th.testing.assert_close(sampled, clean.expand(6, 2))
 
 

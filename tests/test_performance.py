@@ -1,5 +1,5 @@
 """The speed-ups of the performance work change no result: the fused twin critic is two independent MLPs, the
-scalar-constant sampling loop is the reverse step, the multi-tensor Adam is Adam, ``predict`` is one batched
+sampling loop is the chain of reverse steps, the multi-tensor Adam is Adam, ``predict`` is one batched
 pass, and fewer inference steps (DDIM) is an option of every diffusion policy, saved with the model."""
 
 import numpy as np
@@ -85,7 +85,7 @@ def test_ensemble_critic_rejects_no_critics():
 
 @pytest.mark.parametrize("beta_schedule", ["vp", "linear", "cosine"])
 def test_sampling_loop_equals_the_reverse_step_chain(beta_schedule):
-    """The loop with per-step scalar constants gives the same actions as reverse_step with gathered tables."""
+    """``sample`` is the chain of ``reverse_step`` calls from x_T, drawing its noise in the same order."""
     schedule = DiffusionSchedule(7, beta_schedule)
     denoiser = NoisePredictionNetwork(2, 3, [16, 16]).eval()
     features = th.randn(10, 3)

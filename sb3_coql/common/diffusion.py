@@ -92,9 +92,6 @@ class DiffusionSchedule(nn.Module):
         }
         for name, table in tables.items():
             self.register_buffer(name, table.float(), persistent=False)
-        # The same tables as Python numbers (float32 values), for the sampling loops: every row of a sampled
-        # batch is at the same step, so a scalar multiply replaces a gather and a broadcast per table and step.
-        self._step_constants = {name: table.float().tolist() for name, table in tables.items()}
 
     @staticmethod
     def _gather(table: th.Tensor, t: th.Tensor, like: th.Tensor) -> th.Tensor:
@@ -139,22 +136,6 @@ class DiffusionSchedule(nn.Module):
                 f"{n_inference_steps}: sampling can skip steps of the trained chain (DDIM), not add steps to it."
             )
 
-    def _denoise_all_rows(
-        self, denoiser: "NoisePredictionNetwork", action: th.Tensor, step: int, features: th.Tensor
-    ) -> th.Tensor:
-        """The denoiser's noise prediction for every row of ``action``, all at ``step``."""
-        t = th.full((action.shape[0],), step, device=action.device, dtype=th.long)
-        return denoiser(action, t, features)
-
-    def _start_at_step(self, noisy: th.Tensor, step: int, predicted_noise: th.Tensor) -> th.Tensor:
-        """``predict_start_from_noise`` for a batch whose rows are all at ``step``."""
-        constants = self._step_constants
-        start = (
-            constants["sqrt_recip_alphas_cumprod"][step] * noisy
-            - constants["sqrt_recipm1_alphas_cumprod"][step] * predicted_noise
-        )
-        return start.clamp(-1.0, 1.0) if self.clip_denoised else start
-
     def sample(
         self,
         denoiser: "NoisePredictionNetwork",
@@ -173,15 +154,11 @@ class DiffusionSchedule(nn.Module):
         if n_inference_steps is not None and n_inference_steps != self.n_diffusion_steps:
             return self.ddim_sample(denoiser, features, action_dim, n_inference_steps, generator)
         batch_size = features.shape[0]
-        constants = self._step_constants
         action = th.randn(batch_size, action_dim, device=features.device, generator=generator)
         for step in range(self.n_diffusion_steps, 0, -1):
+            t = th.full((batch_size,), step, device=features.device, dtype=th.long)
             noise = th.randn(action.shape, device=features.device, generator=generator)
-            # reverse_step at one step for every row, with the step's constants as scalars (same values).
-            predicted_noise = self._denoise_all_rows(denoiser, action, step, features)
-            start = self._start_at_step(action, step, predicted_noise)
-            mean = constants["posterior_coef_start"][step] * start + constants["posterior_coef_current"][step] * action
-            action = mean + constants["posterior_std"][step] * noise
+            action = self.reverse_step(action, t, denoiser(action, t, features), noise)
         return action
 
     def ddim_sample(
@@ -201,33 +178,22 @@ class DiffusionSchedule(nn.Module):
         EDP uses (15 steps) so that T can be long; it needs no retraining, only the trained chain's tables.
         """
         self.validate_inference_steps(n_inference_steps)
-        constants = self._step_constants
-        action = th.randn(features.shape[0], action_dim, device=features.device, generator=generator)
+        batch_size = features.shape[0]
+        action = th.randn(batch_size, action_dim, device=features.device, generator=generator)
         steps = ddim_timesteps(self.n_diffusion_steps, n_inference_steps)
         for current, following in zip(steps, [*steps[1:], 0], strict=True):
-            predicted_noise = self._denoise_all_rows(denoiser, action, current, features)
-            start = self._start_at_step(action, current, predicted_noise)
-            signal_scale, noise_scale = constants["sqrt_alphas_cumprod"], constants["sqrt_one_minus_alphas_cumprod"]
-            noise = (action - signal_scale[current] * start) / noise_scale[current]
-            action = signal_scale[following] * start + noise_scale[following] * noise
+            t = th.full((batch_size,), current, device=features.device, dtype=th.long)
+            start = self.predict_start_from_noise(action, t, denoiser(action, t, features))
+            noise = (action - self._gather(self.sqrt_alphas_cumprod, t, action) * start) / self._gather(
+                self.sqrt_one_minus_alphas_cumprod, t, action
+            )
+            action = self.q_sample(start, th.full_like(t, following), noise)
         return action
 
 
 def ddim_timesteps(n_diffusion_steps: int, n_inference_steps: int) -> list[int]:
     """``n_inference_steps`` distinct steps spread evenly from T down to 1 (distinct because n_inference_steps <= T)."""
     return th.linspace(n_diffusion_steps, 1, n_inference_steps).round().long().tolist()
-
-
-def ddim_sample(
-    schedule: DiffusionSchedule,
-    denoiser: "NoisePredictionNetwork",
-    features: th.Tensor,
-    action_dim: int,
-    n_sampling_steps: int,
-    generator: th.Generator | None = None,
-) -> th.Tensor:
-    """Function form of :meth:`DiffusionSchedule.ddim_sample` (EDP's name for the number of steps)."""
-    return schedule.ddim_sample(denoiser, features, action_dim, n_sampling_steps, generator)
 
 
 class SinusoidalTimeEmbedding(nn.Module):

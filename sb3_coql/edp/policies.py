@@ -5,11 +5,7 @@ from typing import Any
 
 import torch as th
 
-from sb3_coql.common.diffusion import ddim_sample, ddim_timesteps
 from sb3_coql.diffusion_ql.policies import DiffusionQLPolicy
-
-# The DDIM sampler is shared by every diffusion policy (common/diffusion.py); EDP's tests and users import it here.
-__all__ = ["EDPPolicy", "MlpPolicy", "ddim_sample", "ddim_timesteps"]
 
 
 class EDPPolicy(DiffusionQLPolicy):
