@@ -22,7 +22,7 @@ test: install
 	$(PY) -m pytest -q -n 2 tests
 
 demo: install
-	$(PY) examples/train_navigation.py --dataset navigation/noisy-v0 --save coql_nav
+	$(PY) examples/train_navigation.py --dataset navigation/noisy-v1 --save coql_nav
 
 benchmark: install
 	$(PY) benchmarks/update_speed.py

@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 NAVIGATION_ENV = "sb3_coql/Navigation-v0"
-NAVIGATION_DATASET = "navigation/slow-noisy-v0"
+NAVIGATION_DATASET = "navigation/slow-noisy-v1"
 # (method key, label); the fine-tuned methods first.
 METHODS = {"coql": "CoQL", "iql": "IQL", "sac": "SAC from scratch"}
 OFFLINE_METHODS = ("coql", "iql")

@@ -10,7 +10,7 @@ models with the same sampling seed and the same evaluation episodes, so settings
   the chosen actions (reward 1 inside the goal disc) over many draws, with the stochastic selection (the paper's
   protocol) and the arg-max; and the guidance direction grad_a Q~(s, a_t, t) against the exact gradient of
   E[r(a_0) | a_t] at several t (cosine similarity per t; grad_a Q(s, a_t) beside it).
-- **env** (default ``sb3_coql/Navigation-v0`` with ``navigation/noisy-v0``, single actions, the zoo configs'
+- **env** (default ``sb3_coql/Navigation-v0`` with ``navigation/noisy-v1``, single actions, the zoo configs'
   hyperparameters, fewer gradient steps on the quick budget): success rate and return over evaluation episodes with
   ``deterministic=False`` (the stochastic energy-based selection of the paper). ``--env/--dataset`` picks another
   task, e.g. a MuJoCo dataset of ours (``--tasks env --env Hopper-v5 --dataset sb3coql/hopper/medium-replay-v0``;
@@ -54,7 +54,7 @@ from finetune import interval_estimates
 from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 NAVIGATION_ENV = "sb3_coql/Navigation-v0"
-NAVIGATION_DATASET = "navigation/noisy-v0"
+NAVIGATION_DATASET = "navigation/noisy-v1"
 TASKS = ("bandit", "env")
 GUIDANCE_SCALES = {"bandit": (0.1, 0.3, 1.0, 3.0), "env": (0.01, 0.03, 0.1, 0.3, 1.0, 3.0)}
 KEEP_FRACTIONS = (0.5, 0.25, 0.1)

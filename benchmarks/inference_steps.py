@@ -92,7 +92,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algo", default="coql", choices=sorted(ALGORITHMS))
     parser.add_argument("--task", default="navigation", choices=["navigation", "good-bad"])
-    parser.add_argument("--dataset", default="navigation/noisy-v0")
+    parser.add_argument("--dataset", default="navigation/noisy-v1")
     parser.add_argument("--model", default=None, help="a saved model to evaluate instead of training one")
     parser.add_argument("--n-diffusion-steps", type=int, default=20, help="T of the model trained here")
     parser.add_argument("--train-steps", type=int, default=10_000)

@@ -14,7 +14,7 @@ def main() -> None:
     args = parser.parse_args()
 
     env = gym.make("sb3_coql/Navigation-v0")
-    model = CoQL("MlpPolicy", env, dataset="navigation/noisy-v0", verbose=1, seed=0)
+    model = CoQL("MlpPolicy", env, dataset="navigation/noisy-v1", verbose=1, seed=0)
     model.learn(total_timesteps=args.steps, progress_bar=True)
 
     obs, _ = env.reset(seed=0)

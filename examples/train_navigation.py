@@ -20,7 +20,7 @@ ENV_ID = "sb3_coql/Navigation-v0"
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--algo", default="coql", choices=sorted(ALGORITHMS))
-    parser.add_argument("--dataset", default="navigation/noisy-v0", help="Minari id (built locally when missing)")
+    parser.add_argument("--dataset", default="navigation/noisy-v1", help="Minari id (built locally when missing)")
     parser.add_argument(
         "--steps", type=int, default=None, help="gradient steps (default: the zoo config's n_timesteps)"
     )

@@ -155,7 +155,7 @@ def test_d4rl_task_of_ids():
     assert d4rl_task("mujoco/halfcheetah/medium-expert-v0") == "halfcheetah"
     assert d4rl_task("D4RL/kitchen/complete-v2") == "kitchen"
     assert d4rl_task("sb3coql/hopper/medium-replay-v0") == "hopper"
-    assert d4rl_task("navigation/noisy-v0") is None
+    assert d4rl_task("navigation/noisy-v1") is None
     assert d4rl_task("mujoco/humanoidstandup/simple-v0") is None
 
 

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import sb3_coql.envs  # noqa: F401  (registers the environment)
+from sb3_coql.datasets import DatasetError, load_offline_data
 from sb3_coql.datasets.navigation import (
     DEFAULT_N_EPISODES,
     NAVIGATION_DATASET_IDS,
@@ -25,11 +26,14 @@ from sb3_coql.envs.navigation import (
     MAX_SPEED,
     SLIT_CENTERS_Y,
     SLIT_WIDTH,
+    START_POSITION,
     STEP_REWARD,
     WALL_HALF_THICKNESS,
     NavigationDemonstrator,
     NavigationEnv,
     first_contact,
+    minimum_steps_to_goal,
+    optimal_return,
 )
 
 N_SMALL_EPISODES = 20
@@ -154,7 +158,7 @@ def test_demonstrator_reaches_goal_through_either_slit(seed):
             if terminated or truncated:
                 break
         assert info["is_success"] and not info["collision"]
-        # It crosses near the middle of the slit it chose (it leaves the first waypoint up to a step early).
+        # It crosses on the centre line of the slit it chose, reached long before the wall.
         assert max_abs_y_at_wall < SLIT_WIDTH / 4
     assert slits_used == {0, 1}
 
@@ -205,14 +209,51 @@ def test_slow_dataset_scales_each_episode_by_one_speed(minari_dir):
     dataset = build_navigation_dataset(NAVIGATION_SLOW, n_episodes=N_SMALL_EPISODES, seed=0)
     speeds = set()
     for episode in dataset.iterate_episodes():
-        # The noiseless demonstrator's actions are unit vectors, so their norm is the episode's speed.
-        norms = np.linalg.norm(episode.actions, axis=1)
-        np.testing.assert_allclose(norms, norms[0], rtol=1e-5)
-        speed = min(SLOW_SPEEDS, key=lambda s: abs(s - norms[0]))
-        assert norms[0] == pytest.approx(speed, rel=1e-5)
+        # The noiseless demonstrator moves in x at the box's limit, +1, on every step: x is the episode's speed.
+        np.testing.assert_allclose(episode.actions[:, 0], episode.actions[0, 0], rtol=1e-6)
+        speed = min(SLOW_SPEEDS, key=lambda s: abs(s - episode.actions[0, 0]))
+        assert episode.actions[0, 0] == pytest.approx(speed, rel=1e-6)
         assert episode.infos["is_success"][-1]
         speeds.add(speed)
     assert len(speeds) > 1
+
+
+def test_no_episode_reaches_the_goal_faster_than_the_demonstrator():
+    # Bound: every goal point has x >= 0.6 and no step moves x by more than MAX_SPEED, from anywhere, with any action.
+    env = NavigationEnv()
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        env.reset(options={"position": (rng.uniform(-0.9, -0.1), rng.uniform(-0.9, 0.9))})
+        before = env.position
+        env.step(rng.uniform(-3.0, 3.0, size=2).astype(np.float32))  # outside the box too: clipped
+        assert abs(env.position[0] - before[0]) <= MAX_SPEED + 1e-12
+    goal_angles = np.linspace(0.0, 2 * np.pi, 1000)
+    assert (GOAL_POSITION[0] + GOAL_RADIUS * np.cos(goal_angles)).min() >= GOAL_POSITION[0] - GOAL_RADIUS - 1e-12
+    bound = int(np.ceil(round((GOAL_POSITION[0] - GOAL_RADIUS - START_POSITION[0]) / MAX_SPEED, 9)))
+    assert minimum_steps_to_goal() == bound == 26
+    assert optimal_return() == STEP_REWARD * (bound - 1)
+
+    # The demonstrator meets the bound through either slit: nav-opt's episodes are optimal.
+    env = gym.make(NAVIGATION_ENV_ID)
+    for slit in range(len(SLIT_CENTERS_Y)):
+        demonstrator = NavigationDemonstrator()
+        demonstrator.reset(slit=slit)
+        obs, _ = env.reset(seed=0)
+        rewards, done = [], False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(demonstrator(obs))
+            rewards.append(reward)
+            done = terminated or truncated
+        assert info["is_success"] and len(rewards) == bound and sum(rewards) == optimal_return()
+
+
+def test_retired_v0_ids_name_their_replacement(minari_dir):
+    env = gym.make(NAVIGATION_ENV_ID)
+    for dataset_id in NAVIGATION_DATASET_IDS:
+        old = dataset_id.replace("-v1", "-v0")
+        with pytest.raises(DatasetError, match=f"'{old}' is a retired version.*Fix: use '{dataset_id}'"):
+            load_offline_data(old, env.observation_space, env.action_space)
+    assert not any(minari_dir.iterdir()), "a retired id must not be built"
 
 
 def test_all_datasets_registered_with_builders(minari_dir):

@@ -215,7 +215,7 @@ def test_train_writes_the_zoo_files_then_enjoy_and_record_video_replay(tmp_path,
     assert evaluations["timesteps"].tolist() == [10, 20]
     assert (run_folder / "best_model.zip").is_file()
     config = yaml.load((run_folder / NAV_FOLDER / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
-    assert config["dataset"] == "navigation/noisy-v0" and config["n_timesteps"] == 10000  # -n overrides the budget
+    assert config["dataset"] == "navigation/noisy-v1" and config["n_timesteps"] == 10000  # -n overrides the budget
     assert list((tmp_path / "tb").rglob("events.out.tfevents.*")), "TensorBoard logs are missing"
 
     model = CoQL.load(run_folder / f"{NAV_FOLDER}.zip")
@@ -236,7 +236,7 @@ def test_train_writes_the_zoo_files_then_enjoy_and_record_video_replay(tmp_path,
 
 
 def test_two_workers_share_one_study_then_a_trial_is_retrained(tmp_path, monkeypatch):
-    load_offline_data("navigation/noisy-v0")  # built here once, not by both workers at the same time
+    load_offline_data("navigation/noisy-v1")  # built here once, not by both workers at the same time
     storage = tmp_path / "coql_study.log"  # optuna JournalStorage, as rl_zoo3 makes it for a .log path
     common = [
         "--algo", "coql", "--env", NAV, "-optimize", "--storage", str(storage), "--study-name", "nav",

@@ -22,7 +22,12 @@ from minari.storage import get_dataset_path
 
 from sb3_coql.datasets.d4rl import with_flat_observations
 from sb3_coql.datasets.offline_data import DatasetError, DatasetSource, OfflineData
-from sb3_coql.datasets.registry import build_dataset, interrupted_dataset_builds, list_buildable_datasets
+from sb3_coql.datasets.registry import (
+    build_dataset,
+    interrupted_dataset_builds,
+    list_buildable_datasets,
+    retired_dataset_id,
+)
 from sb3_coql.datasets.spaces import check_data_matches_spaces, check_spaces, refuse_images
 
 # D4RL layout, shared by hdf5, npz and dict sources.
@@ -120,6 +125,14 @@ def _load(dataset: Any) -> OfflineData:
 
 def _from_minari_id(dataset_id: str) -> OfflineData:
     stored_at = get_dataset_path(dataset_id)
+    retired = retired_dataset_id(dataset_id)
+    if retired is not None:
+        replaced_by, reason = retired
+        where = f"a copy is stored at {stored_at}, but " if (stored_at / "data").exists() else ""
+        raise DatasetError(
+            f"'{dataset_id}' is a retired version: {where}sb3-coql no longer builds or loads it ({reason}). "
+            f"Fix: use '{replaced_by}' (built locally on first use)."
+        )
     if (stored_at / "data").exists():
         try:
             dataset = minari.load_dataset(dataset_id)

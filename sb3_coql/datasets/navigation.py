@@ -9,13 +9,13 @@ import gymnasium as gym
 import minari
 import numpy as np
 
-from sb3_coql.datasets.registry import register_dataset_builder, staged_dataset_build
+from sb3_coql.datasets.registry import register_dataset_builder, retire_dataset_id, staged_dataset_build
 from sb3_coql.envs import NAVIGATION_ENV_ID
 from sb3_coql.envs.navigation import NavigationDemonstrator
 
 # Std of the Gaussian noise added to each component of every demonstrator action (actions lie in [-1, 1]).
-# With SLIT_WIDTH this makes the noisy demonstrator fail 25-35% of its episodes (15% when slowed), always by
-# hitting the wall, mostly at a slit's edge.
+# With SLIT_WIDTH this makes the noisy demonstrator fail about 12% of its episodes (7% when slowed; seed 0, 200
+# episodes), always by hitting the wall, mostly at a slit's edge, and take 40 steps on average instead of 26.
 ACTION_NOISE_STD = 0.9
 # Speeds of the slow datasets, one drawn per episode, scaling the demonstrator's actions.
 SLOW_SPEEDS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -25,10 +25,10 @@ N_REFERENCE_EPISODES = 100
 REFERENCE_SEED = 0
 AUTHOR = "sb3-coql"
 
-NAVIGATION_OPT = "navigation/opt-v0"
-NAVIGATION_NOISY = "navigation/noisy-v0"
-NAVIGATION_SLOW = "navigation/slow-v0"
-NAVIGATION_SLOW_NOISY = "navigation/slow-noisy-v0"
+NAVIGATION_OPT = "navigation/opt-v1"
+NAVIGATION_NOISY = "navigation/noisy-v1"
+NAVIGATION_SLOW = "navigation/slow-v1"
+NAVIGATION_SLOW_NOISY = "navigation/slow-noisy-v1"
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ _SPECS: dict[str, _DatasetSpec] = {
         noisy=False,
         slow=False,
         description="Optimal demonstrations: the scripted demonstrator goes through one of the two slits, "
-        "drawn per episode, at full speed.",
+        "drawn per episode, at the action box's full speed, in the fewest steps any policy can take.",
     ),
     NAVIGATION_NOISY: _DatasetSpec(
         noisy=True,
@@ -190,6 +190,12 @@ def summarize_navigation_dataset(dataset: minari.MinariDataset) -> dict[str, flo
 
 for _dataset_id in NAVIGATION_DATASET_IDS:
     register_dataset_builder(_dataset_id, functools.partial(build_navigation_dataset, _dataset_id))
+    retire_dataset_id(
+        _dataset_id.replace("-v1", "-v0"),
+        _dataset_id,
+        "its demonstrator took unit-length steps, 33 per episode, which a policy using the action box's diagonals "
+        "beats; v1's takes the shortest possible episodes, 26 steps",
+    )
 
 
 if __name__ == "__main__":

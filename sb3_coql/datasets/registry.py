@@ -22,6 +22,8 @@ from sb3_coql.files import BUILD_MARKER, InterruptedBuild, atomic_directory, ato
 DatasetBuilder = Callable[[], minari.MinariDataset]
 
 _BUILDERS: dict[str, DatasetBuilder] = {}
+# Ids sb3-coql built once and no longer builds: old id -> (the id that replaces it, why).
+_RETIRED: dict[str, tuple[str, str]] = {}
 _MINARI_ROOT_VARIABLE = "MINARI_DATASETS_PATH"
 # The staging root of each build running in this process, by dataset id: a builder that stages its own dataset
 # (navigation, bandit) inside build_dataset, which stages every builder, then writes once, not into a stage of a stage.
@@ -36,6 +38,22 @@ def register_dataset_builder(dataset_id: str, builder: DatasetBuilder) -> None:
 def get_dataset_builder(dataset_id: str) -> DatasetBuilder | None:
     """The builder registered for ``dataset_id``, or ``None`` when it cannot be built locally."""
     return _BUILDERS.get(dataset_id)
+
+
+def retire_dataset_id(dataset_id: str, replaced_by: str, reason: str) -> None:
+    """
+    Mark ``dataset_id`` as a version sb3-coql no longer builds (Minari's convention: changed data, new version).
+
+    :param dataset_id: the old id, e.g. ``navigation/opt-v1``
+    :param replaced_by: the id to use instead, e.g. ``navigation/opt-v1``
+    :param reason: what changed, for the error message
+    """
+    _RETIRED[dataset_id] = (replaced_by, reason)
+
+
+def retired_dataset_id(dataset_id: str) -> tuple[str, str] | None:
+    """``(replacing id, reason)`` for a retired version (:func:`retire_dataset_id`), else ``None``."""
+    return _RETIRED.get(dataset_id)
 
 
 def list_buildable_datasets() -> list[str]:
@@ -102,12 +120,12 @@ def staged_dataset_build(dataset_id: str, replace: bool = False) -> Iterator[Pat
 
     Example::
 
-        with staged_dataset_build("navigation/opt-v0", replace=True):
+        with staged_dataset_build("navigation/opt-v1", replace=True):
             collector = minari.DataCollector(env)
             ...
-            collector.create_dataset("navigation/opt-v0", ...)
+            collector.create_dataset("navigation/opt-v1", ...)
             collector.close()
-        dataset = minari.load_dataset("navigation/opt-v0")
+        dataset = minari.load_dataset("navigation/opt-v1")
 
     :param dataset_id: the Minari id being built
     :param replace: replace a dataset stored under the id; the old one is kept until the new one is whole.

@@ -16,7 +16,7 @@ SLIT_WIDTH = 0.15
 START_POSITION = (-0.7, 0.0)
 GOAL_POSITION = (0.7, 0.0)
 GOAL_RADIUS = 0.1
-# Distance covered by one step at full action: an optimal episode takes 33 steps.
+# Largest change of each coordinate in one step (the action box is [-1, 1]^2): an optimal episode takes 26 steps.
 MAX_SPEED = 0.05
 # The demonstrator slowed to speed 0.2 needs 165 steps without noise and up to about 290 with it, so the
 # time limit leaves room for even the slowest noisy demonstrations to reach the goal.
@@ -189,18 +189,34 @@ class NavigationEnv(gym.Env):
         return image
 
 
-# Waypoints sit this far from the wall faces, on the slit's centre line, so the demonstrator crosses the
-# wall straight through the middle of the slit.
-WAYPOINT_WALL_CLEARANCE = 0.075
-# A waypoint counts as reached within this distance: one full-speed step, so the demonstrator never
-# circles around a waypoint it keeps overshooting.
-WAYPOINT_TOLERANCE = MAX_SPEED
+def minimum_steps_to_goal() -> int:
+    """
+    A lower bound on the length of any episode that reaches the goal from the start, walls ignored.
+
+    Every point of the goal disc has ``x >= GOAL_POSITION[0] - GOAL_RADIUS``, and one step changes ``x`` by at most
+    ``MAX_SPEED`` (the action box bounds each component by 1), so no action sequence gets there in fewer steps.
+    The demonstrator reaches the goal in exactly this many steps through either slit, so its episodes are optimal.
+    """
+    distance = (GOAL_POSITION[0] - GOAL_RADIUS) - START_POSITION[0]
+    # Rounded before the ceiling: 1.3 / 0.05 is 26.000000000000004 in floating point.
+    return int(np.ceil(round(distance / MAX_SPEED, 9)))
+
+
+def optimal_return() -> float:
+    """Return of a shortest episode: ``STEP_REWARD`` on every step but the last, which reaches the goal."""
+    return (minimum_steps_to_goal() - 1) * STEP_REWARD + GOAL_REWARD
 
 
 class NavigationDemonstrator:
     """
-    Scripted demonstrator for :class:`NavigationEnv`: picks one of the two slits at random per episode,
-    heads at full speed to a waypoint just before the slit, one just after it, then to the goal centre.
+    Scripted demonstrator for :class:`NavigationEnv`: picks one of the two slits at random per episode and moves at
+    the action box's full speed, ``x`` always at +1 (towards the goal) and ``y`` at up to +-1: towards the slit's
+    centre line until the wall is passed, then towards the goal's.
+
+    Moving in ``x`` at the box's limit on every step makes the episodes as short as any can be
+    (:func:`minimum_steps_to_goal`): 26 steps, return -25. (Version 0 of the datasets took unit-length steps
+    towards waypoints, 33 steps, which a policy using the box's diagonals could beat.) The slit's centre line is
+    reached after 10 steps, long before the wall, so the crossing itself is straight.
 
     Call :meth:`reset` at the start of every episode, then ``demonstrator(observation)`` each step.
 
@@ -210,7 +226,6 @@ class NavigationDemonstrator:
     def __init__(self, seed: int | np.random.SeedSequence | None = None) -> None:
         self._rng = np.random.default_rng(seed)
         self.slit = 0
-        self._waypoints: list[np.ndarray] = []
         self.reset()
 
     def reset(self, slit: int | None = None) -> int:
@@ -221,27 +236,18 @@ class NavigationDemonstrator:
         :return: the slit chosen
         """
         self.slit = int(self._rng.integers(len(SLIT_CENTERS_Y))) if slit is None else slit
-        y = SLIT_CENTERS_Y[self.slit]
-        offset = WALL_HALF_THICKNESS + WAYPOINT_WALL_CLEARANCE
-        self._waypoints = [np.array([-offset, y]), np.array([offset, y]), np.array(GOAL_POSITION)]
         return self.slit
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         """
-        Full-speed action towards the current waypoint.
+        Full-speed action towards the goal, through the episode's slit.
 
         :param observation: the agent's position
-        :return: unit-norm action, shape ``(2,)``, float32
+        :return: action in the box, shape ``(2,)``, float32
         """
-        position = np.asarray(observation, dtype=np.float64)
-        # Drop waypoints already reached or already passed in x (noise can carry the agent past one),
-        # always keeping the goal as the last target.
-        while len(self._waypoints) > 1 and (
-            np.linalg.norm(self._waypoints[0] - position) <= WAYPOINT_TOLERANCE or position[0] >= self._waypoints[0][0]
-        ):
-            self._waypoints.pop(0)
-        direction = self._waypoints[0] - position
-        norm = np.linalg.norm(direction)
-        if norm == 0.0:
-            return np.zeros(2, dtype=np.float32)
-        return np.clip(direction / norm, -1.0, 1.0).astype(np.float32)
+        x, y = np.asarray(observation, dtype=np.float64)
+        # Until the agent is past the wall (noise can carry it back), it lines up with its slit.
+        target_y = SLIT_CENTERS_Y[self.slit] if x <= WALL_HALF_THICKNESS else GOAL_POSITION[1]
+        # Proportional in the last step before a target, so the agent lands on it instead of oscillating around it.
+        command = np.array([GOAL_POSITION[0] - x, target_y - y]) / MAX_SPEED
+        return np.clip(command, -1.0, 1.0).astype(np.float32)

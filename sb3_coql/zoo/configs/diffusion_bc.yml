@@ -6,7 +6,7 @@ sb3_coql/Navigation-v0:
   # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
   actor_lr_decay_steps: 10000
   policy: MlpPolicy
-  dataset: navigation/noisy-v0
+  dataset: navigation/noisy-v1
   # Same budget and learning rate as CoQL's entry.
   learning_rate: 0.001
 

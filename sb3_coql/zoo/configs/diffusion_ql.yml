@@ -9,7 +9,7 @@
 sb3_coql/Navigation-v0:
   n_timesteps: 10000
   policy: MlpPolicy
-  dataset: navigation/noisy-v0
+  dataset: navigation/noisy-v1
   # Same budget, learning rate (for every network) and observation normalisation as CoQL's entry, so the comparison
   # differs only in the policy update.
   learning_rate: 0.001

@@ -8,7 +8,7 @@
 sb3_coql/Navigation-v0:
   n_timesteps: 10000
   policy: MlpPolicy
-  dataset: navigation/noisy-v0
+  dataset: navigation/noisy-v1
   # Same budget, learning rate and observation normalisation as CoQL's entry.
   learning_rate: 0.001
   normalize_observations: true

@@ -12,7 +12,7 @@ sb3_coql/Navigation-v0:
   # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
   actor_lr_decay_steps: 10000
   policy: MlpPolicy
-  dataset: navigation/noisy-v0
+  dataset: navigation/noisy-v1
   # Same budget, learning rate, network and observation normalisation as CoQL's entry, so the comparison differs
   # only in the policy update.
   learning_rate: 0.001
