@@ -178,7 +178,16 @@ class DiffusionPolicy(OfflinePolicy):
     :param n_diffusion_steps: number of diffusion steps T
     :param beta_schedule: noise schedule: "vp", "linear" or "cosine"
     :param n_action_samples: number N of candidate actions sampled per observation at inference
-    :param selection_temperature: inverse temperature of the softmax over Q in energy-based selection
+    :param selection_temperature: inverse temperature of the softmax over Q in energy-based selection (over the
+        standardised Q with ``standardize_selection``); it can be changed on a loaded model
+        (``model.policy.selection_temperature = 3.0``)
+    :param standardize_selection: take the softmax over Q standardised over the N candidates of each observation,
+        z = (Q - mean Q) / (std Q + eps), instead of over raw Q. A softmax over raw Q depends on the scale of the
+        rewards (``reward_scale``, ``normalize_returns``, the dataset's units): one temperature is nearly the arg-max
+        on one dataset and nearly uniform on another. z is invariant to any positive affine transform of Q, so the
+        same temperature means the same sharpness for every reward scale. Equal scores give a uniform choice. It
+        can be changed on a loaded model (``model.policy.standardize_selection = True``); the arg-max
+        (``deterministic=True``) does not depend on it
     :param time_embedding_dim: size of the diffusion-step embedding
     :param chunk_size: H, the number of consecutive actions denoised (and scored) as one chunk; 1 is single actions
     :param n_action_steps: k <= H, the actions of each chosen chunk executed before replanning (default: H)
@@ -202,6 +211,7 @@ class DiffusionPolicy(OfflinePolicy):
         beta_schedule: BetaScheduleName = "vp",
         n_action_samples: int = 50,
         selection_temperature: float = 1.0,
+        standardize_selection: bool = False,
         time_embedding_dim: int = 16,
         chunk_size: int = 1,
         n_action_steps: int | None = None,
@@ -218,6 +228,7 @@ class DiffusionPolicy(OfflinePolicy):
         self.beta_schedule = beta_schedule
         self.n_action_samples = n_action_samples
         self.selection_temperature = selection_temperature
+        self.standardize_selection = standardize_selection
         self.time_embedding_dim = time_embedding_dim
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)
         self.n_inference_steps = n_inference_steps  # type: ignore[assignment]  (None: resolved to T)
@@ -265,6 +276,7 @@ class DiffusionPolicy(OfflinePolicy):
             beta_schedule=self.beta_schedule,
             n_action_samples=self.n_action_samples,
             selection_temperature=self.selection_temperature,
+            standardize_selection=self.standardize_selection,
             time_embedding_dim=self.time_embedding_dim,
             chunk_size=self.chunk_size,
             n_action_steps=self.n_action_steps,
@@ -303,7 +315,8 @@ class DiffusionPolicy(OfflinePolicy):
     ) -> th.Tensor:
         """Energy-based selection among ``candidates`` (batch, N, action_dim); subclasses may weigh differently."""
         scores = self.candidate_scores(features, candidates)
-        return select_by_energy(candidates, scores, self.selection_temperature, deterministic, generator)
+        temperature, standardize = self.selection_temperature, self.standardize_selection
+        return select_by_energy(candidates, scores, temperature, deterministic, generator, standardize=standardize)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         """``n_action_samples`` candidates for every observation, sampled in one batched pass, then selection."""

@@ -2,6 +2,43 @@
 
 import torch as th
 
+# Added to the candidates' standard deviation before dividing by it: N equal scores (std 0) standardise to N zeros,
+# a uniform choice, never a division by zero; small enough to leave any spread a critic produces unchanged.
+STANDARDIZE_EPS = 1e-6
+
+
+def standardize_scores(scores: th.Tensor, eps: float = STANDARDIZE_EPS) -> th.Tensor:
+    """
+    z = (Q - mean_N Q) / (std_N Q + eps) over the N candidates of each observation (the population std, so N = 1
+    gives z = 0). z is invariant to any positive affine transform a * Q + b (a > 0) of the scores.
+
+    :param scores: Q-values, shape (batch, n_candidates)
+    :param eps: added to the std so that equal scores give zeros
+    :return: the standardised scores, same shape
+    """
+    mean = scores.mean(dim=1, keepdim=True)
+    std = scores.std(dim=1, keepdim=True, correction=0)
+    return (scores - mean) / (std + eps)
+
+
+def selection_probabilities(scores: th.Tensor, temperature: float, standardize: bool = False) -> th.Tensor:
+    """
+    The probability of choosing each candidate: softmax(temperature * Q), or softmax(temperature * z) with
+    ``standardize``, z being Q standardised over the candidates of its observation (:func:`standardize_scores`).
+
+    A softmax over raw Q depends on the scale of the rewards (``reward_scale``, ``normalize_returns``, the dataset's
+    units): one temperature is nearly the arg-max for one dataset and nearly uniform for another. Over z the same
+    temperature gives the same sharpness for every reward scale.
+
+    :param scores: Q-values, shape (batch, n_candidates)
+    :param temperature: inverse temperature of the softmax; 0 is uniform
+    :param standardize: standardise the scores over the candidates first
+    :return: probabilities, shape (batch, n_candidates), each row summing to 1
+    """
+    if standardize:
+        scores = standardize_scores(scores)
+    return th.softmax(temperature * scores, dim=1)
+
 
 def select_by_energy(
     candidates: th.Tensor,
@@ -10,6 +47,7 @@ def select_by_energy(
     deterministic: bool,
     generator: th.Generator | None = None,
     weights: th.Tensor | None = None,
+    standardize: bool = False,
 ) -> th.Tensor:
     """
     Choose one candidate per observation.
@@ -21,13 +59,16 @@ def select_by_energy(
     :param generator: the model's seeded generator, so a seeded model repeats its choices
     :param weights: non-negative sampling weights (batch, n_candidates) used instead of the softmax
         (IDQL's expectile weights); a row of zeros takes the arg-max
+    :param standardize: softmax over the scores standardised over the candidates of each observation, so that
+        ``temperature`` means the same sharpness whatever the reward scale (:func:`selection_probabilities`);
+        neither the arg-max nor ``weights`` use it
     :return: the chosen actions, shape (batch, action_dim)
     """
     if deterministic:
         index = scores.argmax(dim=1)
     else:
         if weights is None:
-            probabilities = th.softmax(temperature * scores, dim=1)
+            probabilities = selection_probabilities(scores, temperature, standardize)
         else:
             best = th.nn.functional.one_hot(scores.argmax(dim=1), scores.shape[1]).to(weights.dtype)
             probabilities = th.where(weights.sum(dim=1, keepdim=True) > 0, weights, best)

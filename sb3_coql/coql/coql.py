@@ -63,6 +63,10 @@ class CoQL(OfflineAlgorithm):
     :param beta_schedule: noise schedule: "vp" (Diffusion-QL), "linear" (DDPM) or "cosine" (Improved DDPM)
     :param n_action_samples: N, the candidate actions sampled per observation by ``predict``
     :param selection_temperature: inverse temperature of the softmax over Q that picks among the candidates
+    :param standardize_selection: softmax over Q standardised over the N candidates of each observation,
+        (Q - mean) / (std + eps), instead of raw Q: scale-free, the same ``selection_temperature`` gives the same
+        sharpness for every reward scale (``reward_scale``, ``normalize_returns``, the dataset's units), as it is
+        invariant to any positive affine transform of Q (see :class:`~sb3_coql.common.policies.DiffusionPolicy`)
     :param use_consistent_critic: train the consistent critic and weight with Q~; ``False`` is the paper's
         "No Consistent Critic" ablation, which weights with Q(s, a_{t-1}) instead
     :param consistency_tau: EMA rate of the consistency target network of Eq. 10
@@ -109,6 +113,7 @@ class CoQL(OfflineAlgorithm):
         beta_schedule: BetaScheduleName = "vp",
         n_action_samples: int = 50,
         selection_temperature: float = 1.0,
+        standardize_selection: bool = False,
         use_consistent_critic: bool = True,
         consistency_tau: float = 0.005,
         max_grad_norm: float | None = None,
@@ -156,6 +161,7 @@ class CoQL(OfflineAlgorithm):
         self.beta_schedule = beta_schedule
         self.n_action_samples = n_action_samples
         self.selection_temperature = selection_temperature
+        self.standardize_selection = standardize_selection
         self.use_consistent_critic = use_consistent_critic
         self.consistency_tau = consistency_tau
         self.max_grad_norm = max_grad_norm
@@ -169,6 +175,7 @@ class CoQL(OfflineAlgorithm):
             beta_schedule=self.beta_schedule,
             n_action_samples=self.n_action_samples,
             selection_temperature=self.selection_temperature,
+            standardize_selection=self.standardize_selection,
             use_consistent_critic=self.use_consistent_critic,
             **self._chunking_policy_kwargs(),
         )

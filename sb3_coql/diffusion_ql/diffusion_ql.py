@@ -135,6 +135,10 @@ class DiffusionQL(OfflineAlgorithm):
     :param max_grad_norm: clip the gradient norm of the actor and of the critic to this value (None: no clipping)
     :param n_action_samples: N, the candidate actions sampled per observation by ``predict``
     :param selection_temperature: inverse temperature of the softmax over Q that picks among the candidates
+    :param standardize_selection: softmax over Q standardised over the N candidates of each observation,
+        (Q - mean) / (std + eps), instead of raw Q: scale-free, the same ``selection_temperature`` gives the same
+        sharpness for every reward scale (``reward_scale``, ``normalize_returns``, the dataset's units), as it is
+        invariant to any positive affine transform of Q (see :class:`~sb3_coql.common.policies.DiffusionPolicy`)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model);
         Diffusion-QL trains on raw observations
     :param reward_normalization: normalise the dataset's rewards before ``reward_scale`` and ``reward_bias``:
@@ -180,6 +184,7 @@ class DiffusionQL(OfflineAlgorithm):
         max_grad_norm: float | None = 1.0,
         n_action_samples: int = 50,
         selection_temperature: float = 1.0,
+        standardize_selection: bool = False,
         normalize_observations: bool = False,
         reward_normalization: RewardNormalization | None = None,
         reward_scale: float = 1.0,
@@ -238,6 +243,7 @@ class DiffusionQL(OfflineAlgorithm):
         self.max_grad_norm = max_grad_norm
         self.n_action_samples = n_action_samples
         self.selection_temperature = selection_temperature
+        self.standardize_selection = standardize_selection
         if _init_setup_model:
             self._setup_model()
 
@@ -247,6 +253,7 @@ class DiffusionQL(OfflineAlgorithm):
             beta_schedule=self.beta_schedule,
             n_action_samples=self.n_action_samples,
             selection_temperature=self.selection_temperature,
+            standardize_selection=self.standardize_selection,
         )
         super()._setup_model()
         self._update_critic_learning_rate()

@@ -118,6 +118,10 @@ class EDP(DiffusionQL):
     :param max_grad_norm: clip the gradient norm of the actor (and of the TD3 critic) to this value (None: no clipping)
     :param n_action_samples: N, the candidate actions sampled per observation by ``predict``
     :param selection_temperature: inverse temperature of the softmax over Q that picks among the candidates
+    :param standardize_selection: softmax over Q standardised over the N candidates of each observation,
+        (Q - mean) / (std + eps), instead of raw Q: scale-free, the same ``selection_temperature`` gives the same
+        sharpness for every reward scale (``reward_scale``, ``normalize_returns``, the dataset's units), as it is
+        invariant to any positive affine transform of Q (see :class:`~sb3_coql.common.policies.DiffusionPolicy`)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model);
         EDP trains on raw observations
     :param reward_normalization: normalise the dataset's rewards before ``reward_scale`` and ``reward_bias``:
@@ -167,6 +171,7 @@ class EDP(DiffusionQL):
         max_grad_norm: float | None = 1.0,
         n_action_samples: int = 50,
         selection_temperature: float = 1.0,
+        standardize_selection: bool = False,
         normalize_observations: bool = False,
         reward_normalization: RewardNormalization | None = None,
         reward_scale: float = 1.0,
@@ -207,6 +212,7 @@ class EDP(DiffusionQL):
             max_grad_norm=max_grad_norm,
             n_action_samples=n_action_samples,
             selection_temperature=selection_temperature,
+            standardize_selection=standardize_selection,
             normalize_observations=normalize_observations,
             reward_normalization=reward_normalization,
             reward_scale=reward_scale,

@@ -68,6 +68,11 @@ class IDQL(OfflineAlgorithm):
     :param selection: how ``predict`` picks among the candidates: "expectile" (IDQL's importance weights),
         "softmax" (exp(``selection_temperature`` Q)) or "argmax"
     :param selection_temperature: inverse temperature of the softmax over Q (``selection="softmax"`` only)
+    :param standardize_selection: ``selection="softmax"`` only: softmax over Q standardised over the N candidates of
+        each observation, (Q - mean) / (std + eps), instead of raw Q: scale-free, the same ``selection_temperature``
+        gives the same sharpness for every reward scale (``reward_scale``, ``normalize_returns``, the dataset's
+        units), as it is invariant to any positive affine transform of Q; the expectile weights and the arg-max
+        do not use it
     :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0, as IDQL; the
         critics keep ``learning_rate``
     :param actor_lr_decay_steps: the gradient steps (``num_timesteps``, over every ``learn`` call) after which
@@ -116,6 +121,7 @@ class IDQL(OfflineAlgorithm):
         n_action_samples: int = 64,
         selection: SelectionName = "expectile",
         selection_temperature: float = 1.0,
+        standardize_selection: bool = False,
         actor_lr_decay: bool = True,
         actor_lr_decay_steps: int = 3_000_000,
         chunk_size: int = 1,
@@ -162,6 +168,7 @@ class IDQL(OfflineAlgorithm):
         self.n_action_samples = n_action_samples
         self.selection = selection
         self.selection_temperature = selection_temperature
+        self.standardize_selection = standardize_selection
         self._set_actor_lr_decay(actor_lr_decay, actor_lr_decay_steps)
         self._set_chunking(chunk_size, n_action_steps)
         if _init_setup_model:
@@ -176,6 +183,7 @@ class IDQL(OfflineAlgorithm):
             n_action_samples=self.n_action_samples,
             selection=self.selection,
             selection_temperature=self.selection_temperature,
+            standardize_selection=self.standardize_selection,
             expectile=self.expectile,
             use_actor_target=self.actor_ema_tau is not None,
             **self._chunking_policy_kwargs(),

@@ -21,6 +21,7 @@ class IDQLPolicy(DiffusionPolicy):
 
     - "expectile": sample proportionally to IDQL's weight |tau - 1(Q - V < 0)| (``sample_implicit_policy``)
     - "softmax": sample from softmax(``selection_temperature`` * Q), the energy-based selection of Section 4.4
+      (over Q standardised over the candidates with ``standardize_selection``, which the other two ignore)
     - "argmax": always the candidate of highest Q
 
     ``deterministic=True`` takes the arg-max of Q for every mode, which is how IDQL's code evaluates.
