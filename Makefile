@@ -14,7 +14,7 @@ $(VENV)/.installed: setup.py pyproject.toml constraints.txt
 	$(PIP) install -q --upgrade pip
 	# torch first, pinned: an unpinned torch pulls a multi-GB CUDA build
 	$(PIP) install -q -c constraints.txt torch==2.13.0
-	$(PIP) install -q -c constraints.txt -e ".[tests,plots,mujoco,zoo]"
+	$(PIP) install -q -c constraints.txt -e ".[tests,plots,mujoco,zoo,benchmarks]"
 	touch $@
 
 test: install

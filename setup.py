@@ -28,6 +28,8 @@ setup(
     extras_require={
         "mujoco": ["mujoco==3.11.0", "gymnasium-robotics>=1.4.2,<1.5"],
         "plots": ["matplotlib"],
+        # benchmarks/: figures, and rliable's stratified-bootstrap confidence intervals (Agarwal et al. 2021).
+        "benchmarks": ["matplotlib", "rliable"],
         # `python -m sb3_coql.datasets build`: the RL Zoo's SAC hyperparameters and algorithm table, MuJoCo envs.
         "datasets": ["rl_zoo3>=2.9.2", "mujoco==3.11.0"],
         # optuna>=4: rl_zoo3 opens `--storage x.log` as optuna.storages.journal.JournalFileBackend (new in 4.0).
