@@ -1,0 +1,1029 @@
+"""The navigation tables (issue 13): every configuration x dataset x seed trained offline on the four navigation
+datasets and evaluated on ``sb3_coql/Navigation-v0`` under one protocol, with learning curves and 95% intervals.
+
+Tables (``--table``):
+
+- ``single``: single actions (H = 1), the seven configurations: CoQL, CoQL without the consistent critic,
+  DiffusionQL, EDP, IDQL, DiffusionBC and IQL;
+- ``chunked``: the paper's Tables 2-3, action chunks (``--chunk-size`` H = 4, ``--n-action-steps`` k = 2): BC
+  (DiffusionBC), IDQL, CoQL without the consistent critic and CoQL;
+- ``chunk-sweep``: CoQL and IDQL with H in (1, 2, 4, 8), k = max(1, H // 2), on one dataset (``--datasets``,
+  default ``navigation/noisy-v1``), so that the chunk size is chosen from evidence.
+
+Protocol, the same for every run (one function, :func:`train_and_evaluate`, trains every run of every table):
+
+- hyperparameters from ``sb3_coql/zoo/configs/<algo>.yml`` (``load_hyperparameters``, the Navigation-v0 entry); the
+  actor's cosine learning-rate decay (IQL, IDQL, DiffusionBC) spans the run's budget, whatever it is;
+- SB3's ``EvalCallback`` (``deterministic=False``) evaluates every ``eval_freq`` gradient steps on a
+  ``Monitor``-wrapped env seeded once at ``seed + 1000``, reading success from ``info["is_success"]``: the curve;
+- selection is the paper's stochastic energy-based one (``deterministic=False``: a softmax over Q of the N
+  candidates, Section 4.4); IDQL with ``selection="softmax"``, as the CoQL paper describes its IDQL baseline; the
+  other settings (temperature, standardisation, N) are each algorithm's defaults, recorded in every run;
+  DiffusionBC samples once (nothing to select), IQL samples its Gaussian;
+- at the end, ``n_final_episodes`` episodes with the stochastic selection (the tables' first, protocol, numbers)
+  and as many with the arg-max over Q (``deterministic=True``; IQL: its Gaussian's mean; DiffusionBC: unchanged);
+  the best evaluation of the curve by mean return is stored too ("online model selection": it picks the
+  checkpoint with the evaluation episodes themselves, so it is optimistic);
+- a cell is the mean over seeds with a 95% stratified-bootstrap confidence interval (``rliable``); CoQL and IDQL are
+  compared per dataset with both intervals and rliable's probability of improvement P(CoQL > IDQL).
+
+Resumable: every run writes ``<runs-dir>/<configuration>__<dataset>__H<H>_k<k>__seed<seed>__<budget>.json``
+(atomically) as soon as it finishes; running the same command again skips the runs already there. A run with the
+same settings finished for another table (CoQL and IDQL on navigation/noisy-v1 at H = 1 or H = 4, k = 2) is copied
+from that table's runs instead of trained again. ``--workers`` trains runs in parallel spawned processes, one torch
+thread each, seed by seed. ``--report-only`` trains nothing and writes the tables and the figure from the run files
+present (a missing cell shows as an en dash).
+
+    python benchmarks/navigation_tables.py --table single                 # quick budget, every core
+    python benchmarks/navigation_tables.py --table chunked
+    python benchmarks/navigation_tables.py --table chunk-sweep
+    python benchmarks/navigation_tables.py --table single --full          # the full budget
+    python benchmarks/navigation_tables.py --table single --report-only   # tables + figure from the runs present
+
+Writes ``benchmarks/results/navigation/<table>.{json,md}`` (runs in ``benchmarks/results/navigation/<table>/runs``)
+and ``docs/navigation_<table>.png``: success rate and return against gradient steps, one panel per dataset.
+"""
+
+import argparse
+import inspect
+import json
+import os
+import re
+import sys
+import tempfile
+import textwrap
+import time
+import warnings
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_coql.files import atomic_write_text
+
+# results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
+# file by path (tests/test_navigation_tables.py).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
+
+ENV_ID = "sb3_coql/Navigation-v0"
+DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
+SWEEP_DATASET = "navigation/noisy-v1"
+# The best return any policy can reach from the start (26 steps at the action box's full speed, the last one onto
+# the goal). Hard-coded until sb3_coql exports it with the v1 datasets; then import it from there.
+OPTIMAL_RETURN = -25.0
+NAVIGATION_RESULTS = RESULTS / "navigation"
+TABLES = ("single", "chunked", "chunk-sweep")
+SWEEP_CHUNK_SIZES = (1, 2, 4, 8)
+# The tables' mark for a cell without a finished run (an en dash).
+MISSING = "\u2013"
+CONFIDENCE = 0.95
+# Bootstrap resamples of a cell's interval, of every point of a learning curve, and of P(CoQL > IDQL) (slower).
+CELL_REPS = 5000
+CURVE_REPS = 2000
+IMPROVEMENT_REPS = 2000
+
+
+@dataclass(frozen=True)
+class Variant:
+    """
+    One row of a table: an algorithm with the arguments that make it this configuration, and its chunking.
+
+    :param label: the row's name in this table
+    :param algo: the algorithm's short name (``sb3_coql.ALGORITHMS``)
+    :param arguments: constructor arguments over the zoo config's
+    :param chunk_size: H, actions per chunk
+    :param n_action_steps: k, actions executed before replanning
+    """
+
+    label: str
+    algo: str
+    arguments: dict[str, Any] = field(default_factory=dict)
+    chunk_size: int = 1
+    n_action_steps: int = 1
+
+    @property
+    def key(self) -> str:
+        """What the run trains, whatever the table calls it: algorithm and arguments (``coql__use_...-False``)."""
+        parts = [self.algo, *(f"{name}-{value}" for name, value in sorted(self.arguments.items()))]
+        return "__".join(parts)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """
+    How long every run trains and how it is evaluated.
+
+    :param name: "quick", "full" or "custom" (a budget changed on the command line)
+    :param steps: gradient steps per run
+    :param eval_freq: gradient steps between the curve's evaluations
+    :param n_eval_episodes: episodes per evaluation of the curve
+    :param n_final_episodes: episodes of each final evaluation (stochastic and arg-max)
+    :param seeds: the seeds of every cell
+    """
+
+    name: str
+    steps: int
+    eval_freq: int
+    n_eval_episodes: int
+    n_final_episodes: int
+    seeds: tuple[int, ...]
+
+
+SEEDS = (0, 1, 2, 3, 4)
+# The zoo configs' 10k steps, the curve every 1000 on 10 episodes. Measured on the 2-core machine under load (a
+# 200-step smoke run, one torch thread), gradient steps/s: CoQL ~30, CoQL without the consistent critic ~43,
+# DiffusionQL ~10, EDP ~11, IDQL ~47, DiffusionBC ~95, IQL ~55, and ~10 ms per evaluation step for the methods that
+# score 50-64 candidates. So a quick run costs about 7, 5, 19, 17, 5, 2 and 3 min; one (dataset, seed) of the single
+# table ~1 core-hour, the whole table (4 datasets x 5 seeds) ~20 core-hours, the chunked one ~7, the sweep ~4 (~2
+# when the other two tables' CoQL and IDQL runs are reused).
+QUICK = Budget("quick", 10_000, 1000, 10, 50, SEEDS)
+# Three times the zoo configs' budget, for the curves to flatten; the curve every 2000 steps on 20 episodes.
+# About 3x the quick budget's cost.
+FULL = Budget("full", 30_000, 2000, 20, 50, SEEDS)
+
+COQL = Variant("CoQL", "coql")
+COQL_NO_CONSISTENT_CRITIC = Variant("CoQL, no consistent critic", "coql", {"use_consistent_critic": False})
+# The softmax over Q the CoQL paper describes for its IDQL baseline (IDQL's own default draws by expectile weights).
+IDQL = Variant("IDQL", "idql", {"selection": "softmax"})
+SINGLE = (
+    COQL,
+    COQL_NO_CONSISTENT_CRITIC,
+    Variant("DiffusionQL", "diffusion_ql"),
+    Variant("EDP", "edp"),
+    IDQL,
+    Variant("DiffusionBC", "diffusion_bc"),
+    Variant("IQL", "iql"),
+)
+# The paper's order and names (Tables 2-3).
+CHUNKED = (Variant("BC", "diffusion_bc"), IDQL, COQL_NO_CONSISTENT_CRITIC, COQL)
+
+
+def sweep_n_action_steps(chunk_size: int) -> int:
+    """k of the H sweep: half of every chunk is executed before replanning (k = max(1, H // 2))."""
+    return max(1, chunk_size // 2)
+
+
+def table_variants(
+    table: str, chunk_size: int = 4, n_action_steps: int = 2, chunk_sizes: Sequence[int] = SWEEP_CHUNK_SIZES
+) -> list[Variant]:
+    """
+    The rows of one table.
+
+    :param table: "single", "chunked" or "chunk-sweep"
+    :param chunk_size: H of the chunked table
+    :param n_action_steps: k of the chunked table
+    :param chunk_sizes: the H values of the sweep
+    """
+    if table == "single":
+        return list(SINGLE)
+    if table == "chunked":
+        return [replace(variant, chunk_size=chunk_size, n_action_steps=n_action_steps) for variant in CHUNKED]
+    if table == "chunk-sweep":
+        return [
+            replace(
+                variant,
+                label=f"{variant.label}, H = {size}, k = {sweep_n_action_steps(size)}",
+                chunk_size=size,
+                n_action_steps=sweep_n_action_steps(size),
+            )
+            for variant in (COQL, IDQL)
+            for size in chunk_sizes
+        ]
+    raise ValueError(f"Unknown table {table!r}: choose one of {list(TABLES)}")
+
+
+def short_name(dataset: str) -> str:
+    """``navigation/slow-noisy-v1`` -> ``nav-slow-noisy``, the paper's column names."""
+    return "nav-" + re.sub(r"-v\d+$", "", dataset.split("/")[-1])
+
+
+def run_name(variant: Variant, dataset: str, seed: int, budget: str) -> str:
+    """File name of one run's JSON: what it trains, on which dataset, chunking, seed and budget."""
+    return (
+        f"{variant.key}__{dataset.replace('/', '_')}__H{variant.chunk_size}_k{variant.n_action_steps}"
+        f"__seed{seed}__{budget}.json"
+    )
+
+
+def run_spec(variant: Variant, dataset: str, seed: int, budget: Budget) -> dict[str, Any]:
+    """Everything that makes two runs the same run (a finished run is reused only if its spec is this one)."""
+    return {
+        "algo": variant.algo,
+        "arguments": variant.arguments,
+        "chunk_size": variant.chunk_size,
+        "n_action_steps": variant.n_action_steps,
+        "dataset": dataset,
+        "seed": seed,
+        "steps": budget.steps,
+        "eval_freq": budget.eval_freq,
+        "n_eval_episodes": budget.n_eval_episodes,
+        "n_final_episodes": budget.n_final_episodes,
+    }
+
+
+# ----------------------------------------------------------------------------------------------- one run
+
+
+def make_curve_callback(eval_env, n_eval_episodes: int, eval_freq: int, log_path: str):
+    """
+    SB3's ``EvalCallback`` with the paper's stochastic selection (``deterministic=False``), timing its evaluations
+    so that training time leaves them out. ``EvalCallback`` reads success from ``info["is_success"]`` and keeps its
+    results only with a ``log_path`` (its ``evaluations.npz`` goes there).
+    """
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    class CurveCallback(EvalCallback):
+        def __init__(self):
+            super().__init__(
+                eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path,
+                deterministic=False, verbose=0, warn=False,
+            )
+            self.eval_seconds = 0.0
+
+        def _on_step(self) -> bool:
+            start = time.perf_counter()
+            n_evaluations = len(self.evaluations_timesteps)
+            continue_training = super()._on_step()
+            if len(self.evaluations_timesteps) > n_evaluations:
+                self.eval_seconds += time.perf_counter() - start
+            return continue_training
+
+        def curve(self) -> dict[str, list]:
+            return {
+                "gradient_steps": [int(step) for step in self.evaluations_timesteps],
+                "success_rate": [float(np.mean(flags)) for flags in self.evaluations_successes],
+                "mean_return": [float(np.mean(returns)) for returns in self.evaluations_results],
+                "mean_length": [float(np.mean(lengths)) for lengths in self.evaluations_length],
+            }
+
+    return CurveCallback()
+
+
+def best_evaluation(curve: dict[str, list]) -> dict[str, Any] | None:
+    """The curve's best evaluation by mean return, success rate breaking ties; None for an empty curve."""
+    if not curve["gradient_steps"]:
+        return None
+    index = max(range(len(curve["gradient_steps"])), key=lambda i: (curve["mean_return"][i], curve["success_rate"][i]))
+    return {
+        "gradient_steps": curve["gradient_steps"][index],
+        "success_rate": curve["success_rate"][index],
+        "mean_return": curve["mean_return"][index],
+        "selected_by": "online model selection: the curve's best evaluation by mean return (optimistic: the same "
+        "episodes choose the checkpoint and score it)",
+    }
+
+
+def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
+    """One run, the same for every table: train one configuration on one dataset with its curve, evaluate it with
+    the stochastic and the arg-max selection, write its JSON to ``job["path"]`` and return it."""
+    import gymnasium as gym
+    import torch as th
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
+    from sb3_coql import ALGORITHMS
+    from sb3_coql.common.evaluation import evaluate_with_success
+    from sb3_coql.common.hyperparameters import load_hyperparameters
+    from sb3_coql.datasets import load_offline_data
+
+    th.set_num_threads(1)
+    started_at, wall_start = utc_now(), time.perf_counter()
+    spec, seed, steps = job["spec"], job["spec"]["seed"], job["spec"]["steps"]
+    algorithm = ALGORITHMS[spec["algo"]]
+    _, hyperparameters = load_hyperparameters(spec["algo"], ENV_ID, dataset=spec["dataset"])
+    if "actor_lr_decay_steps" in inspect.signature(algorithm).parameters:
+        # IQL, IDQL and BC decay the actor's learning rate over the whole run, whatever its budget.
+        hyperparameters["actor_lr_decay_steps"] = steps
+    arguments = {**hyperparameters, **spec["arguments"]}
+    if spec["chunk_size"] > 1:
+        arguments.update(chunk_size=spec["chunk_size"], n_action_steps=spec["n_action_steps"])
+    env = gym.make(ENV_ID)
+    data = load_offline_data(spec["dataset"], env.observation_space, env.action_space)
+    model = algorithm("MlpPolicy", env, dataset=data, seed=seed, device=job["device"], **arguments)
+
+    eval_env = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID))])
+    eval_env.seed(seed + 1000)
+    with tempfile.TemporaryDirectory(prefix="navigation_eval_") as log_dir:
+        callback = make_curve_callback(
+            eval_env, spec["n_eval_episodes"], spec["eval_freq"], os.path.join(log_dir, "evaluations")
+        )
+        start = time.perf_counter()
+        model.learn(steps, callback=callback)
+        learn_seconds = time.perf_counter() - start
+    curve = callback.curve()
+
+    final, start = {}, time.perf_counter()
+    for name, deterministic in (("stochastic", False), ("argmax", True)):
+        final_env = Monitor(gym.make(ENV_ID))
+        final_env.reset(seed=seed + 1000)
+        result = evaluate_with_success(model, final_env, spec["n_final_episodes"], deterministic=deterministic)
+        final[name] = {
+            "deterministic": deterministic,
+            "success_rate": result.success_rate,
+            "mean_return": result.mean_return,
+            "std_return": result.std_return,
+            "mean_length": float(np.mean(result.lengths)),
+            "returns": result.returns.tolist(),
+            "successes": result.successes.astype(int).tolist(),
+        }
+    final_seconds = time.perf_counter() - start
+    policy = model.policy
+    # Only a policy with a critic selects among candidates (DiffusionBC samples once, IQL its Gaussian).
+    selection = {
+        name: getattr(policy, name)
+        for name in ("selection", "selection_temperature", "standardize_selection", "n_action_samples")
+        if getattr(policy, "use_critic", False) and hasattr(policy, name)
+    }
+    record = {
+        "name": Path(job["path"]).name,
+        "configuration": job["label"],
+        "variant": job["key"],
+        **spec,
+        "budget": job["budget"],
+        "spec": spec,
+        "selection": selection,
+        "hyperparameters": json.loads(json.dumps(arguments, default=repr)),
+        "hyperparameter_source": f"sb3_coql/zoo/configs/{spec['algo']}.yml[{ENV_ID}]",
+        "device": str(model.device),
+        "train_seconds": round(learn_seconds - callback.eval_seconds, 1),
+        "eval_seconds": round(callback.eval_seconds + final_seconds, 1),
+        "wall_seconds": round(time.perf_counter() - wall_start, 1),
+        "curve": curve,
+        "final": final,
+        "best_during_training": best_evaluation(curve),
+        "demonstrations": demonstration_summary(data),
+        "started": started_at,
+        "finished": utc_now(),
+        # A table's runs may come from several invocations (it resumes), so each records the code it ran.
+        "code": code_version(),
+    }
+    atomic_write_text(job["path"], json.dumps(record, indent=2) + "\n")
+    stochastic, argmax = final["stochastic"], final["argmax"]
+    print(
+        f"{job['label']} on {spec['dataset']} seed {seed}: success {stochastic['success_rate']:.2f} (arg-max "
+        f"{argmax['success_rate']:.2f}), return {stochastic['mean_return']:.1f} (arg-max {argmax['mean_return']:.1f})"
+        f" ({record['train_seconds']:.0f} s train, {record['eval_seconds']:.0f} s eval)",
+        flush=True,
+    )
+    return record
+
+
+def demonstration_summary(data) -> dict[str, Any]:
+    """Success rate and return of a dataset's own episodes (the tables' demonstrations row)."""
+    returns = data.episode_returns
+    successes = data.episode_successes
+    return {
+        "success_rate": float(np.mean(successes)) if successes is not None else None,
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "n_episodes": len(returns),
+    }
+
+
+# ----------------------------------------------------------------------------------------------- planning
+
+
+def plan_runs(
+    variants: Sequence[Variant],
+    datasets: Sequence[str],
+    budget: Budget,
+    runs_dir: Path,
+    reuse_dirs: Sequence[Path] = (),
+    device: str = "auto",
+) -> tuple[list[dict], list[dict]]:
+    """
+    The jobs still to train and the runs already finished, seed by seed (so that a budget cut short still has every
+    configuration on the same seeds), the slowest configurations of each seed first. A run finished in one of
+    ``reuse_dirs`` with the same spec is copied into ``runs_dir`` instead of trained again.
+
+    :raises SystemExit: when ``runs_dir`` holds a run of the same name with other settings
+    """
+    slowest_first = ("coql", "diffusion_ql", "edp", "idql", "iql", "diffusion_bc")
+    cost_order = {algo: rank for rank, algo in enumerate(slowest_first)}
+    jobs, finished = [], []
+    for seed in budget.seeds:
+        ordered = sorted(variants, key=lambda v: (cost_order.get(v.algo, 0), -v.chunk_size))
+        for variant in ordered:
+            for dataset in datasets:
+                name = run_name(variant, dataset, seed, budget.name)
+                path, spec = runs_dir / name, run_spec(variant, dataset, seed, budget)
+                if path.exists():
+                    run = json.loads(path.read_text())
+                    if run["spec"] != spec:
+                        raise SystemExit(
+                            f"{path} was run with other settings ({different_settings(run['spec'], spec)}) than the "
+                            f"ones asked for. Fix: give this budget its own --runs-dir, or delete the file to train it "
+                            "again."
+                        )
+                    finished.append(run)
+                    continue
+                reused = reusable_run(name, spec, reuse_dirs)
+                if reused is not None:
+                    run = json.loads(reused.read_text())
+                    run["reused_from"] = str(reused.relative_to(REPO) if reused.is_relative_to(REPO) else reused)
+                    atomic_write_text(path, json.dumps(run, indent=2) + "\n")
+                    finished.append(run)
+                    continue
+                jobs.append(
+                    {
+                        "label": variant.label, "key": variant.key, "spec": spec, "budget": budget.name,
+                        "device": device, "path": str(path),
+                    }
+                )
+    return jobs, finished
+
+
+def different_settings(found: dict[str, Any], wanted: dict[str, Any]) -> str:
+    changed = [key for key in wanted if found.get(key) != wanted[key]]
+    return ", ".join(f"{key} {found.get(key)!r} instead of {wanted[key]!r}" for key in changed)
+
+
+def reusable_run(name: str, spec: dict[str, Any], reuse_dirs: Sequence[Path]) -> Path | None:
+    """The first finished run named ``name`` in ``reuse_dirs`` with exactly this spec, if any."""
+    for folder in reuse_dirs:
+        candidate = folder / name
+        if candidate.is_file() and json.loads(candidate.read_text()).get("spec") == spec:
+            return candidate
+    return None
+
+
+def run_jobs(jobs: list[dict], workers: int) -> tuple[list[dict], list[str]]:
+    """Train the jobs, in ``workers`` spawned processes (one torch thread each) or in this one; a run that fails is
+    reported and the others go on. :return: the finished runs and the failures' messages"""
+    finished, failures = [], []
+    if workers <= 1:
+        for job in jobs:
+            try:
+                finished.append(train_and_evaluate(job))
+            except Exception as error:  # one broken run must not lose the hours of the others
+                failures.append(f"{job['path']}: {type(error).__name__}: {error}")
+                print(f"FAILED {failures[-1]}", flush=True)
+        return finished, failures
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(train_and_evaluate, job): job for job in jobs}
+        for done, future in enumerate(as_completed(futures), start=1):
+            try:
+                finished.append(future.result())
+            except Exception as error:
+                failures.append(f"{futures[future]['path']}: {type(error).__name__}: {error}")
+                print(f"FAILED {failures[-1]}", flush=True)
+            print(f"{done} of {len(jobs)} runs done", flush=True)
+    return finished, failures
+
+
+# ----------------------------------------------------------------------------------------------- statistics
+
+
+@contextmanager
+def seeded_global_rng(seed: int = 0):
+    """
+    rliable's bootstraps draw their indices from numpy's global generator (``np.random.choice``), whatever
+    ``random_state`` they are given: seed it for each interval, so that a table is the same whatever was computed
+    before it, and give the caller's state back afterwards.
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+def _rliable():
+    try:
+        from rliable import library, metrics
+    except ImportError as error:
+        raise ImportError(
+            "The navigation tables' intervals come from rliable. Fix: pip install rliable (or pip install -e "
+            '".[benchmarks]").'
+        ) from error
+    return library, metrics
+
+
+def interval_estimate(values: Sequence[float], reps: int = CELL_REPS) -> tuple[float, float | None, float | None]:
+    """
+    Mean over seeds with its 95% stratified-bootstrap interval (rliable, percentile, a fixed generator so that a
+    table is reproducible). One value has no spread to resample: its interval is None.
+
+    :return: (mean, lower, upper)
+    """
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values.mean()), None, None
+    mean, lower, upper = curve_interval(values[:, None], reps)
+    return float(mean[0]), float(lower[0]), float(upper[0])
+
+
+def curve_interval(scores: np.ndarray, reps: int = CURVE_REPS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Mean over runs (axis 0) of every column of ``scores`` (runs x evaluation points) and its 95% stratified-bootstrap
+    interval per column (rliable: the runs are resampled within each column).
+    """
+    scores = np.asarray(scores, dtype=float)
+    if len(scores) < 2:
+        return scores.mean(axis=0), scores.mean(axis=0), scores.mean(axis=0)
+    library, _ = _rliable()
+    with warnings.catch_warnings(), seeded_global_rng():
+        # arch (under rliable) deprecates the RandomState that rliable passes it (and does not draw from).
+        warnings.simplefilter("ignore", FutureWarning)
+        points, intervals = library.get_interval_estimates(
+            {"runs": scores}, lambda runs: np.mean(runs, axis=0), reps=reps,
+            confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(0),
+        )
+    return points["runs"], intervals["runs"][0], intervals["runs"][1]
+
+
+def probability_of_improvement(
+    x: Sequence[float], y: Sequence[float], reps: int = IMPROVEMENT_REPS
+) -> tuple[float, float | None, float | None]:
+    """
+    rliable's P(X > Y): the chance that a seed of X scores above a seed of Y (ties count half), with its 95%
+    bootstrap interval (rliable resamples the seeds of X and of Y independently); no interval below two seeds each.
+    """
+    library, metrics = _rliable()
+    x, y = np.asarray(x, dtype=float)[:, None], np.asarray(y, dtype=float)[:, None]
+    point = float(metrics.probability_of_improvement(x, y))
+    if len(x) < 2 or len(y) < 2:
+        return point, None, None
+    with warnings.catch_warnings(), seeded_global_rng():
+        warnings.simplefilter("ignore", FutureWarning)
+        _, intervals = library.get_interval_estimates(
+            {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps,
+            confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(0),
+        )
+    return point, float(intervals["x,y"][0][0]), float(intervals["x,y"][1][0])
+
+
+# ----------------------------------------------------------------------------------------------- report
+
+# (key, title, how a run's value is read)
+PROTOCOLS = {
+    "stochastic": (
+        "stochastic energy-based selection (the paper's protocol)", lambda run, m: run["final"]["stochastic"][m]
+    ),
+    "argmax": ("arg-max over Q (deterministic=True), for comparison", lambda run, m: run["final"]["argmax"][m]),
+    "best": (
+        "best evaluation during training (online model selection: optimistic), stochastic selection",
+        lambda run, m: (run["best_during_training"] or {}).get(m),
+    ),
+}
+METRICS = {"success_rate": ("success rate", ".2f"), "mean_return": ("return", ".1f")}
+
+
+def cell_runs(runs: Sequence[dict], variant: Variant, dataset: str) -> list[dict]:
+    """The finished runs of one cell, by seed."""
+    return sorted(
+        (
+            run for run in runs
+            if run["variant"] == variant.key and run["dataset"] == dataset
+            and run["chunk_size"] == variant.chunk_size and run["n_action_steps"] == variant.n_action_steps
+        ),
+        key=lambda run: run["seed"],
+    )
+
+
+def summarize(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]) -> dict[str, Any]:
+    """Per (variant, dataset): for every protocol and metric the mean over seeds and its interval."""
+    cells: dict[str, dict[str, Any]] = {}
+    for variant in variants:
+        cells[variant.label] = {}
+        for dataset in datasets:
+            found = cell_runs(runs, variant, dataset)
+            cell: dict[str, Any] = {"seeds": [run["seed"] for run in found]}
+            for protocol, (_, read) in PROTOCOLS.items():
+                for metric in METRICS:
+                    # A run whose budget held no evaluation before its end has no best during training.
+                    values = [value for value in (read(run, metric) for run in found) if value is not None]
+                    cell[f"{protocol}_{metric}"] = None
+                    if values:
+                        mean, lower, upper = interval_estimate(values)
+                        cell[f"{protocol}_{metric}"] = {"mean": mean, "lower": lower, "upper": upper, "n": len(values)}
+            cells[variant.label][dataset] = cell
+    return cells
+
+
+def format_interval(value: dict[str, Any] | None, fmt: str, n_seeds: int | None = None) -> str:
+    """``mean [lower, upper] (seeds)``; no interval for one seed, an en dash for no value."""
+    if value is None:
+        return MISSING
+    text = format(value["mean"], fmt)
+    if value["lower"] is not None:
+        text += f" [{format(value['lower'], fmt)}, {format(value['upper'], fmt)}]"
+    return text if n_seeds is None else f"{text} ({n_seeds})"
+
+
+def demonstrations(runs: Sequence[dict], datasets: Sequence[str]) -> dict[str, dict | None]:
+    """Each dataset's own episodes, as its runs recorded them (else loaded here; None where neither can be)."""
+    rows: dict[str, dict | None] = {}
+    for dataset in datasets:
+        recorded = [run["demonstrations"] for run in runs if run["dataset"] == dataset and "demonstrations" in run]
+        if recorded:
+            rows[dataset] = recorded[0]
+            continue
+        try:
+            import gymnasium as gym
+
+            import sb3_coql  # noqa: F401
+            from sb3_coql.datasets import load_offline_data
+
+            env = gym.make(ENV_ID)
+            rows[dataset] = demonstration_summary(load_offline_data(dataset, env.observation_space, env.action_space))
+        except Exception as error:  # a report of the runs present must not fail on a dataset not stored here
+            print(f"no demonstrations row for {dataset}: {error}", flush=True)
+            rows[dataset] = None
+    return rows
+
+
+def metric_table(
+    cells: dict, demos: dict, variants: Sequence[Variant], datasets: Sequence[str], protocol: str, metric: str
+) -> list[str]:
+    """A row per configuration (demonstrations first; the optimum under the returns), a column per dataset."""
+    fmt = METRICS[metric][1]
+    lines = ["| | " + " | ".join(short_name(dataset) for dataset in datasets) + " |"]
+    lines.append("|---" * (len(datasets) + 1) + "|")
+    demo_cells = []
+    for dataset in datasets:
+        row = demos[dataset]
+        if row is None or row.get(metric) is None:
+            demo_cells.append(MISSING)
+        elif metric == "mean_return":
+            demo_cells.append(f"{row['mean_return']:.1f} ± {row['std_return']:.1f}")
+        else:
+            demo_cells.append(format(row[metric], fmt))
+    lines.append("| demonstrations | " + " | ".join(demo_cells) + " |")
+    if metric == "mean_return":
+        lines.append("| optimum | " + " | ".join(f"{OPTIMAL_RETURN:.1f}" for _ in datasets) + " |")
+    for variant in variants:
+        values = [cells[variant.label][dataset][f"{protocol}_{metric}"] for dataset in datasets]
+        row_cells = [format_interval(value, fmt, value and value["n"]) for value in values]
+        lines.append(f"| {variant.label} | " + " | ".join(row_cells) + " |")
+    return lines
+
+
+def comparison_pairs(variants: Sequence[Variant]) -> list[tuple[Variant, Variant]]:
+    """(CoQL, IDQL) of the same chunking, for every chunking in the table."""
+    pairs = []
+    for coql in variants:
+        if coql.key != COQL.key:
+            continue
+        for idql in variants:
+            same_chunking = (idql.chunk_size, idql.n_action_steps) == (coql.chunk_size, coql.n_action_steps)
+            if idql.key == IDQL.key and same_chunking:
+                pairs.append((coql, idql))
+    return pairs
+
+
+def compare(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]) -> list[dict[str, Any]]:
+    """CoQL against IDQL per dataset (and chunking): both intervals and P(CoQL > IDQL), stochastic selection."""
+    rows = []
+    for coql, idql in comparison_pairs(variants):
+        for dataset in datasets:
+            coql_runs, idql_runs = cell_runs(runs, coql, dataset), cell_runs(runs, idql, dataset)
+            row: dict[str, Any] = {
+                "dataset": dataset, "chunking": f"H = {coql.chunk_size}, k = {coql.n_action_steps}",
+                "coql": coql.label, "idql": idql.label,
+            }
+            for metric in METRICS:
+                if not coql_runs or not idql_runs:
+                    row[metric] = None
+                    continue
+                x = [run["final"]["stochastic"][metric] for run in coql_runs]
+                y = [run["final"]["stochastic"][metric] for run in idql_runs]
+                keys = ("mean", "lower", "upper")
+                row[metric] = {
+                    "coql": dict(zip(keys, interval_estimate(x), strict=True)),
+                    "idql": dict(zip(keys, interval_estimate(y), strict=True)),
+                    "p_coql_better": dict(zip(keys, probability_of_improvement(x, y), strict=True)),
+                    "seeds": [len(x), len(y)],
+                }
+            rows.append(row)
+    return rows
+
+
+def comparison_lines(rows: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "| dataset | chunking | metric | CoQL | IDQL | P(CoQL > IDQL) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        for metric, (name, fmt) in METRICS.items():
+            value = row[metric]
+            if value is None:
+                cells = [MISSING] * 3
+            else:
+                cells = [
+                    format_interval(value["coql"], fmt, value["seeds"][0]),
+                    format_interval(value["idql"], fmt, value["seeds"][1]),
+                    format_interval(value["p_coql_better"], ".2f"),
+                ]
+            names = f"| {short_name(row['dataset'])} | {row['chunking']} | {name} | "
+            lines.append(names + " | ".join(cells) + " |")
+    return lines
+
+
+def selection_lines(runs: Sequence[dict], variants: Sequence[Variant]) -> list[str]:
+    """The selection settings each configuration's runs evaluated with, as they recorded them."""
+    lines = []
+    for variant in variants:
+        settings = {json.dumps(run["selection"], sort_keys=True) for run in runs if run["variant"] == variant.key}
+        if settings:
+            described = "; ".join(
+                ", ".join(f"{key} {value}" for key, value in json.loads(text).items()) or "no candidates to choose from"
+                for text in sorted(settings)
+            )
+            lines.append(f"- {variant.label}: {described}")
+    return lines
+
+
+def cost_lines(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]) -> list[str]:
+    lines = [
+        "| configuration | runs | train s per run | eval s per run | gradient steps / s |",
+        "|---|---|---|---|---|",
+    ]
+    for variant in variants:
+        found = [run for dataset in datasets for run in cell_runs(runs, variant, dataset)]
+        if not found:
+            continue
+        train = np.mean([run["train_seconds"] for run in found])
+        evaluation = np.mean([run["eval_seconds"] for run in found])
+        speed = np.mean([run["steps"] / run["train_seconds"] for run in found if run["train_seconds"] > 0])
+        lines.append(f"| {variant.label} | {len(found)} | {train:.0f} | {evaluation:.0f} | {speed:.1f} |")
+    return lines
+
+
+def chunking_text(chunking: Sequence[tuple[int, int]]) -> str:
+    """``single actions (H = 1)``, ``H = 4, k = 2`` or ``(H, k) in (1, 1), (2, 1)``."""
+    if list(chunking) == [(1, 1)]:
+        return "single actions (H = 1)"
+    if len(chunking) == 1:
+        return f"chunks of H = {chunking[0][0]} actions, k = {chunking[0][1]} executed before replanning"
+    return "(H, k) in " + ", ".join(f"({h}, {k})" for h, k in chunking) + " (H actions per chunk, k executed)"
+
+
+def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Variant], figure: Path) -> list[str]:
+    budget, datasets = report["budget"], report["datasets"]
+    cells, demos = report["cells"], report["demonstrations"]
+    chunking = sorted({(v.chunk_size, v.n_action_steps) for v in variants})
+    lines = [
+        f"# Navigation, {report['table']} table",
+        "",
+        f"{budget['name']} budget: {budget['steps']} gradient steps per run, zoo-config hyperparameters "
+        f"(`sb3_coql/zoo/configs/<algo>.yml`, the actor's learning-rate decay over the run), "
+        + chunking_text(chunking)
+        + f"; seeds {list(budget['seeds'])}. Evaluation on `{ENV_ID}` (env seeded once at seed + 1000): the curve "
+        f"every {budget['eval_freq']} steps on {budget['n_eval_episodes']} episodes (SB3's `EvalCallback`), the final "
+        f"evaluations on {budget['n_final_episodes']} episodes each. Cells: mean over seeds [{CONFIDENCE:.0%} "
+        f"stratified-bootstrap confidence interval, rliable] (number of seeds); demonstrations: the dataset's own "
+        f"episodes (return ± std over episodes); optimum: the best return any policy reaches from the start "
+        f"({OPTIMAL_RETURN:.1f}, the same env for every dataset). {report['runs_finished']} runs finished; "
+        f"{report['train_seconds_total'] / 3600:.2f} h of training and {report['eval_seconds_total'] / 3600:.2f} h of "
+        f"evaluation summed over runs; this invocation trained {report['runs_trained_this_invocation']} runs in "
+        f"{report['wall_seconds_this_invocation']:.0f} s on {report['workers']} worker(s).",
+        "",
+        "Selection at evaluation (as each run recorded its policy's settings; `deterministic=False` samples from the "
+        "softmax over the candidates' Q, `deterministic=True` takes the arg-max; DiffusionBC draws one sample either "
+        "way; IQL samples its Gaussian, arg-max: its mean):",
+        "",
+        *selection_lines(runs, variants),
+    ]
+    for protocol, (title, _) in PROTOCOLS.items():
+        for metric, (name, _) in METRICS.items():
+            heading = f"{name.capitalize()}, {title}" if protocol == "best" else f"{name.capitalize()}, final, {title}"
+            lines += ["", f"**{heading}**", ""]
+            lines += metric_table(cells, demos, variants, datasets, protocol, metric)
+    if report["comparison"]:
+        lines += [
+            "",
+            "**CoQL against IDQL per dataset** (final, stochastic selection; P(CoQL > IDQL): rliable's probability "
+            "of improvement, the chance that a CoQL seed scores above an IDQL seed, ties half, 0.5 = no difference, "
+            f"with its {CONFIDENCE:.0%} bootstrap interval)",
+            "",
+            *comparison_lines(report["comparison"]),
+        ]
+    lines += ["", "**Cost per run** (one torch thread)", "", *cost_lines(runs, variants, datasets)]
+    shown = figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure
+    lines += ["", f"Figure: `{shown}`"]
+    return lines
+
+
+def run_curves(runs: Sequence[dict], metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of a cell's runs: the steps every run evaluated at, values shaped (runs, steps)."""
+    if not runs:
+        return np.zeros(0), np.zeros((0, 0))
+    common = sorted(set.intersection(*(set(run["curve"]["gradient_steps"]) for run in runs)))
+    values = [dict(zip(run["curve"]["gradient_steps"], run["curve"][metric], strict=True)) for run in runs]
+    return np.asarray(common), np.asarray([[by_step[step] for step in common] for by_step in values], dtype=float)
+
+
+def plot_curves(
+    runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str], demos: dict, path: Path, title: str
+) -> Path:
+    """Success rate (top) and return (bottom) against gradient steps, a panel per dataset, a line per configuration
+    (mean over seeds, 95% bootstrap band per evaluation point), demonstrations dashed, the optimum dotted."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    width = max(4.6 * len(datasets), 7.0)
+    figure, axes = plt.subplots(2, len(datasets), figsize=(width, 7.5), squeeze=False, sharex="col")
+    sizes = sorted({variant.chunk_size for variant in variants})
+    sweep = len(sizes) > 1
+    for index, variant in enumerate(variants):
+        if sweep:
+            # Colour by H, line style by configuration: the sweep reads as two families of four.
+            color = plt.cm.viridis(sizes.index(variant.chunk_size) / max(1, len(sizes) - 1) * 0.9)
+            style = "-" if variant.key == COQL.key else "-."
+        else:
+            color, style = plt.cm.tab10(index % 10), "-"
+        for column, dataset in enumerate(datasets):
+            found = cell_runs(runs, variant, dataset)
+            for row, metric in enumerate(METRICS):
+                steps, values = run_curves(found, metric)
+                if len(steps) == 0:
+                    continue
+                mean, lower, upper = curve_interval(values)
+                axis = axes[row][column]
+                axis.plot(steps, mean, style, color=color, marker="o", markersize=2.5, linewidth=1.4,
+                          label=f"{variant.label} ({len(found)} seeds)" if column == 0 and row == 0 else None)
+                axis.fill_between(steps, lower, upper, color=color, alpha=0.15, linewidth=0)
+    for column, dataset in enumerate(datasets):
+        demo = demos.get(dataset)
+        for row, (metric, (name, _)) in enumerate(METRICS.items()):
+            axis = axes[row][column]
+            if demo is not None and demo.get(metric) is not None:
+                axis.axhline(demo[metric], color="gray", linestyle="--", linewidth=1.2,
+                             label="demonstrations" if column == 0 and row == 0 else None)
+            if metric == "mean_return":
+                axis.axhline(OPTIMAL_RETURN, color="black", linestyle=":", linewidth=1.2,
+                             label="optimum" if column == 0 else None)
+            else:
+                axis.set_ylim(-0.03, 1.03)
+                axis.set_title(short_name(dataset))
+            axis.set_ylabel(name)
+            axis.grid(alpha=0.3)
+        axes[1][column].set_xlabel("gradient steps")
+    handles, labels = [], []
+    for axis in axes[:, 0]:
+        for handle, label in zip(*axis.get_legend_handles_labels(), strict=True):
+            if label not in labels:
+                handles.append(handle)
+                labels.append(label)
+    # The legend below the panels, as many columns as fit, the figure taller by its rows.
+    n_columns = max(1, min(len(labels), int(width // 2.6)))
+    legend_inches = 0.18 * -(-len(labels) // n_columns) + 0.1
+    figure.set_size_inches(width, 7.5 + legend_inches)
+    figure.legend(handles, labels, loc="lower center", ncol=n_columns, fontsize=8, frameon=False)
+    figure.suptitle(textwrap.fill(title, int(width * 14)), fontsize=9)
+    figure.tight_layout(rect=(0, legend_inches / (7.5 + legend_inches), 1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def write_outputs(
+    table: str,
+    runs: Sequence[dict],
+    variants: Sequence[Variant],
+    datasets: Sequence[str],
+    budget: Budget,
+    output: Path,
+    figure: Path,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
+    """The JSON report, its Markdown tables and the figure, from the finished runs of this table and budget."""
+    wanted = {(v.key, v.chunk_size, v.n_action_steps, d, s) for v in variants for d in datasets for s in budget.seeds}
+    runs = [
+        run for run in runs
+        if (run["variant"], run["chunk_size"], run["n_action_steps"], run["dataset"], run["seed"]) in wanted
+    ]
+    demos = demonstrations(runs, datasets)
+    report = {
+        **run_metadata(f"navigation_tables_{table}"),
+        "table": table,
+        "budget": asdict(budget),
+        "datasets": list(datasets),
+        "configurations": [{"label": v.label, **asdict(v)} for v in variants],
+        "optimal_return": OPTIMAL_RETURN,
+        "runs_finished": f"{len(runs)} of {len(wanted)}",
+        "train_seconds_total": round(sum(run["train_seconds"] for run in runs), 1),
+        "eval_seconds_total": round(sum(run["eval_seconds"] for run in runs), 1),
+        **extra,
+        "demonstrations": demos,
+        "cells": summarize(runs, variants, datasets),
+        "comparison": compare(runs, variants, datasets),
+        "runs": sorted(run["name"] for run in runs),
+    }
+    write_report(report, output, markdown(report, runs, variants, figure))
+    if runs:
+        title = (
+            f"Navigation, {table} table: {budget.name} budget, seeds {list(budget.seeds)}, stochastic selection; "
+            f"mean over seeds and {CONFIDENCE:.0%} bootstrap band"
+        )
+        plot_curves(runs, variants, datasets, demos, figure, title)
+        print(f"figure: {figure}", flush=True)
+    else:
+        print("no finished runs: no figure drawn", flush=True)
+    return report
+
+
+# ----------------------------------------------------------------------------------------------- main
+
+
+def resolve_budget(args: argparse.Namespace) -> Budget:
+    """The chosen budget with the command line's overrides; any override but the seeds makes it "custom"."""
+    budget = FULL if args.full else QUICK
+    changes = {
+        key: getattr(args, key)
+        for key in ("steps", "eval_freq", "n_eval_episodes", "n_final_episodes")
+        if getattr(args, key) is not None and getattr(args, key) != getattr(budget, key)
+    }
+    if changes:
+        budget = replace(budget, name="custom", **changes)
+    if args.seeds is not None:
+        budget = replace(budget, seeds=tuple(args.seeds))
+    return budget
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--table", choices=TABLES, required=True)
+    budgets = parser.add_mutually_exclusive_group()
+    budgets.add_argument("--quick", action="store_true", help=f"the default: {QUICK}")
+    budgets.add_argument("--full", action="store_true", help=f"{FULL}")
+    parser.add_argument("--steps", type=int, default=None, help="gradient steps per run (overrides the budget's)")
+    parser.add_argument("--eval-freq", type=int, default=None, help="gradient steps between the curve's evaluations")
+    parser.add_argument("--n-eval-episodes", type=int, default=None, help="episodes per evaluation of the curve")
+    parser.add_argument("--n-final-episodes", type=int, default=None, help="episodes of each final evaluation")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help=f"default {list(SEEDS)}")
+    parser.add_argument(
+        "--datasets", nargs="+", default=None,
+        help=f"default: the four v1 datasets ({SWEEP_DATASET} for chunk-sweep)",
+    )
+    parser.add_argument("--only", nargs="+", default=None, help="configuration labels to run (default: every row)")
+    parser.add_argument("--chunk-size", type=int, default=4, help="H of the chunked table")
+    parser.add_argument("--n-action-steps", type=int, default=2, help="k of the chunked table")
+    parser.add_argument("--chunk-sizes", type=int, nargs="+", default=list(SWEEP_CHUNK_SIZES), help="H of the sweep")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel training processes")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--runs-dir", default=None, help="a JSON per run (default: results/navigation/<table>/runs)")
+    parser.add_argument("--output", default=None, help="report path, no suffix (default: results/navigation/<table>)")
+    parser.add_argument("--figure", default=None, help="default: docs/navigation_<table>.png")
+    parser.add_argument(
+        "--report-only", action="store_true",
+        help=f"train nothing: write the tables and the figure from the runs present (missing cells: {MISSING})",
+    )
+    args = parser.parse_args(argv)
+
+    budget = resolve_budget(args)
+    variants = table_variants(args.table, args.chunk_size, args.n_action_steps, args.chunk_sizes)
+    if args.only:
+        unknown = set(args.only) - {variant.label for variant in variants}
+        if unknown:
+            rows = [variant.label for variant in variants]
+            parser.error(f"--only {sorted(unknown)}: not rows of the {args.table} table, whose rows are {rows}")
+        variants = [variant for variant in variants if variant.label in args.only]
+    datasets = args.datasets or ([SWEEP_DATASET] if args.table == "chunk-sweep" else list(DATASETS))
+    default_runs_dir = NAVIGATION_RESULTS / args.table / "runs"
+    runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_dir
+    output = Path(args.output) if args.output else NAVIGATION_RESULTS / args.table
+    figure = Path(args.figure) if args.figure else REPO / "docs" / f"navigation_{args.table}.png"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    # The committed tables share identical runs (CoQL and IDQL of the sweep are those of the other two tables).
+    reuse_dirs = [NAVIGATION_RESULTS / table / "runs" for table in TABLES if table != args.table]
+    if runs_dir.resolve() != default_runs_dir.resolve():
+        reuse_dirs = []
+
+    jobs, finished = plan_runs(variants, datasets, budget, runs_dir, reuse_dirs, args.device)
+    if args.report_only:
+        jobs = []
+    print(
+        f"{args.table} table, {budget}: {len(finished)} runs already in {runs_dir}, {len(jobs)} to train on "
+        f"{min(args.workers, max(1, len(jobs)))} worker(s)",
+        flush=True,
+    )
+    start = time.perf_counter()
+    trained, failures = run_jobs(jobs, args.workers)
+    wall = time.perf_counter() - start
+    extra = {
+        "workers": args.workers,
+        "runs_trained_this_invocation": len(trained),
+        "wall_seconds_this_invocation": round(wall, 1),
+        "failures": failures,
+    }
+    write_outputs(args.table, finished + trained, variants, datasets, budget, output, figure, extra)
+    if failures:
+        sys.exit(f"{len(failures)} runs failed (the others are saved; run the same command again to retry them):\n"
+                 + "\n".join(failures))
+
+
+if __name__ == "__main__":
+    main()

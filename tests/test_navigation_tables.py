@@ -1,0 +1,122 @@
+"""benchmarks/navigation_tables.py without training: its resume logic, its intervals, its report of the runs present."""
+
+import dataclasses
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATASET = "navigation/noisy-v1"
+
+
+def _load_benchmark():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "navigation_tables.py"
+    spec = importlib.util.spec_from_file_location("navigation_tables", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+tables = _load_benchmark()
+BUDGET = tables.Budget("custom", steps=20, eval_freq=10, n_eval_episodes=2, n_final_episodes=3, seeds=(0, 1))
+
+
+def finished_run(variant, seed: int, success: float, mean_return: float, budget=BUDGET) -> dict:
+    """A run's JSON as train_and_evaluate writes it, with made-up scores."""
+    spec = tables.run_spec(variant, DATASET, seed, budget)
+    evaluation = {"success_rate": success, "mean_return": mean_return}
+    return {
+        "name": tables.run_name(variant, DATASET, seed, budget.name),
+        "configuration": variant.label,
+        "variant": variant.key,
+        **spec,
+        "budget": budget.name,
+        "spec": spec,
+        "selection": {"n_action_samples": 50, "selection_temperature": 1.0},
+        "train_seconds": 2.0,
+        "eval_seconds": 1.0,
+        "curve": {"gradient_steps": [10, 20], "success_rate": [0.0, success], "mean_return": [-100.0, mean_return]},
+        "final": {"stochastic": dict(evaluation), "argmax": {"success_rate": 0.0, "mean_return": -150.0}},
+        "best_during_training": {"gradient_steps": 20, **evaluation},
+        "demonstrations": {"success_rate": 0.7, "mean_return": -50.0, "std_return": 20.0, "n_episodes": 200},
+    }
+
+
+def write_run(folder: Path, run: dict) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / run["name"]
+    path.write_text(json.dumps(run))
+    return path
+
+
+def test_resume_skips_finished_runs_reuses_identical_ones_and_refuses_other_settings(tmp_path):
+    runs_dir, other_table = tmp_path / "runs", tmp_path / "other" / "runs"
+    variants = tables.table_variants("chunk-sweep", chunk_sizes=(1, 4))
+    coql_h4 = next(v for v in variants if v.key == tables.COQL.key and v.chunk_size == 4)
+    assert coql_h4.n_action_steps == 2
+    write_run(runs_dir, finished_run(coql_h4, 0, 1.0, -30.0))
+    # The same run finished for another table (another label, same settings) is copied, not trained again.
+    idql_h1 = next(v for v in variants if v.key == tables.IDQL.key and v.chunk_size == 1)
+    write_run(other_table, finished_run(tables.IDQL, 1, 0.5, -60.0))
+    # One with other settings is not.
+    write_run(other_table, finished_run(tables.IDQL, 0, 0.5, -60.0, dataclasses.replace(BUDGET, steps=5)))
+
+    jobs, finished = tables.plan_runs(variants, [DATASET], BUDGET, runs_dir, [other_table])
+    assert len(jobs) + len(finished) == len(variants) * len(BUDGET.seeds)
+    done = {(run["variant"], run["chunk_size"], run["seed"]) for run in finished}
+    assert done == {(coql_h4.key, 4, 0), (idql_h1.key, 1, 1)}
+    assert (runs_dir / tables.run_name(idql_h1, DATASET, 1, BUDGET.name)).is_file()
+    assert {(job["key"], job["spec"]["chunk_size"], job["spec"]["seed"]) for job in jobs}.isdisjoint(done)
+    # Seed by seed: every job of seed 0 comes before any of seed 1.
+    seeds = [job["spec"]["seed"] for job in jobs]
+    assert seeds == sorted(seeds)
+
+    changed = dataclasses.replace(BUDGET, n_final_episodes=7)
+    with pytest.raises(SystemExit, match=r"n_final_episodes 3 instead of 7.*--runs-dir"):
+        tables.plan_runs(variants, [DATASET], changed, runs_dir)
+
+
+def test_intervals_contain_the_mean_and_probability_of_improvement_orders_seeds():
+    values = [0.2, 0.4, 0.6, 0.8, 1.0]
+    mean, lower, upper = tables.interval_estimate(values)
+    assert mean == pytest.approx(0.6)
+    assert 0.2 < lower < mean < upper < 1.0
+    # Every seed the same: no spread, and one seed has no interval at all.
+    assert tables.interval_estimate([0.5] * 5) == pytest.approx((0.5, 0.5, 0.5))
+    assert tables.interval_estimate([0.3]) == (0.3, None, None)
+    curve_mean, curve_lower, curve_upper = tables.curve_interval(np.array([values, values[::-1]]).T)
+    np.testing.assert_allclose(curve_mean, [0.6, 0.6])
+    assert np.all(curve_lower < curve_mean) and np.all(curve_mean < curve_upper)
+
+    assert tables.probability_of_improvement([5, 6, 7], [1, 2, 3])[0] == pytest.approx(1.0)
+    assert tables.probability_of_improvement([1, 2, 3], [5, 6, 7])[0] == pytest.approx(0.0)
+    point, lower, upper = tables.probability_of_improvement([1, 1, 1], [1, 1, 1])
+    assert point == pytest.approx(0.5) and lower == pytest.approx(0.5) and upper == pytest.approx(0.5)
+
+
+def test_report_only_tables_from_the_runs_present(tmp_path):
+    runs_dir, output, figure = tmp_path / "runs", tmp_path / "chunked", tmp_path / "figure.png"
+    _, idql, _, coql = tables.table_variants("chunked")
+    for seed, (success, mean_return) in enumerate([(1.0, -26.0), (0.8, -40.0)]):
+        write_run(runs_dir, finished_run(coql, seed, success, mean_return))
+        write_run(runs_dir, finished_run(idql, seed, 0.5, -70.0))
+    arguments = ["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
+                 "--figure", str(figure), "--steps", "20", "--eval-freq", "10", "--n-eval-episodes", "2",
+                 "--n-final-episodes", "3", "--seeds", "0", "1", "--report-only"]
+    tables.main(arguments)
+
+    text = output.with_suffix(".md").read_text()
+    # The stochastic (protocol) table comes first, then the arg-max one, then the best during training.
+    headings = ["**Success rate, final, stochastic", "**Success rate, final, arg-max", "**Success rate, best"]
+    assert [text.index(heading) for heading in headings] == sorted(text.index(heading) for heading in headings)
+    assert "| demonstrations | 0.70 |" in text and "| demonstrations | -50.0 ± 20.0 |" in text
+    assert f"| optimum | {tables.OPTIMAL_RETURN:.1f} |" in text
+    assert f"| BC | {tables.MISSING} |" in text
+    assert "| CoQL | 0.90 [0.80, 1.00] (2) |" in text
+    assert "| nav-noisy | H = 4, k = 2 | success rate | 0.90 [0.80, 1.00] (2) | 0.50 [0.50, 0.50] (2) | 1.00" in text
+    report = json.loads(output.with_suffix(".json").read_text())
+    assert report["runs_finished"] == "4 of 8" and report["runs_trained_this_invocation"] == 0
+    assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
+    assert figure.stat().st_size > 0
