@@ -7,6 +7,7 @@ half-executed chunk, callbacks...
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
@@ -159,3 +160,82 @@ def test_evaluate_policy_runs_a_chunked_model():
     env = Monitor(gym.make(NAVIGATION_ENV_ID))
     rewards, lengths = evaluate_policy(model, env, n_eval_episodes=2, return_episode_rewards=True)
     assert len(rewards) == len(lengths) == 2
+
+
+def test_most_coherent_candidates_keep_the_chunks_that_continue_the_previous_one():
+    from sb3_coql.common.chunking import most_coherent_candidates
+
+    # Two observations, five candidate chunks of H = 3 two-d actions; the previous chunk left 2 actions unexecuted.
+    generator = th.Generator().manual_seed(0)
+    candidates = th.rand((2, 5, 6), generator=generator) * 2 - 1
+    tails = candidates[[0, 1], [3, 1], :4].reshape(2, 2, 2) + 0.01  # obs 0 continues candidate 3, obs 1 candidate 1
+    kept = most_coherent_candidates(candidates, tails, n_keep=2)
+    assert kept.shape == (2, 2, 6)
+    th.testing.assert_close(kept[0, 0], candidates[0, 3])
+    th.testing.assert_close(kept[1, 0], candidates[1, 1])
+    # Only the overlapping H - k actions count: the last action of a chunk never changes the choice.
+    changed = candidates.clone()
+    changed[..., 4:] = 5.0
+    th.testing.assert_close(most_coherent_candidates(changed, tails, 2)[..., :4], kept[..., :4])
+    # Keeping all N returns every candidate, closest first.
+    everything = most_coherent_candidates(candidates, tails, n_keep=5)
+    assert sorted(map(tuple, everything[0].tolist())) == sorted(map(tuple, candidates[0].tolist()))
+
+
+def two_mode_candidates(model, up_first: bool = True):
+    """Candidates of two modes, all-up and all-down chunks, with the critic preferring the mode not yet chosen."""
+    calls = []
+
+    def sample_candidates(features, generator):
+        up = th.zeros(model.policy.chunk_size, 2)
+        up[:, 1] = 0.5 + 0.01 * th.arange(model.policy.chunk_size)
+        chunks = th.stack([up.flatten(), -up.flatten()] * (N_CANDIDATES // 2))
+        return chunks.unsqueeze(0).expand(features.shape[0], -1, -1).clone()
+
+    def candidate_scores(features, candidates):
+        # The first plan prefers up (or down); every later one prefers the other mode than the last chosen.
+        prefer_up = up_first if not calls else calls[-1] < 0
+        calls.append(1 if prefer_up else -1)
+        sign = 1.0 if prefer_up else -1.0
+        return sign * candidates[..., 1]
+
+    model.policy.sample_candidates = sample_candidates
+    model.policy.candidate_scores = candidate_scores
+    return calls
+
+
+def executed_modes(model, n_steps: int) -> list[int]:
+    obs = np.array([-0.7, 0.0], np.float32)
+    state, start, modes = None, np.ones(1, bool), []
+    for _ in range(n_steps):
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        start = np.zeros(1, bool)
+        modes.append(int(np.sign(action[1])))
+    return modes
+
+
+def test_coherent_selection_keeps_the_executed_mode_where_the_arg_max_switches():
+    model = make_chunked(chunk_size=4, n_action_steps=2)
+    two_mode_candidates(model)
+    # Plain arg-max follows a critic that prefers the other mode at every replan: up, down, up, ...
+    assert executed_modes(model, 6) == [1, 1, -1, -1, 1, 1]
+    # Keeping the half of the candidates closest to the unexecuted tail keeps going up.
+    model.policy.coherence_keep_fraction = 0.5
+    two_mode_candidates(model)
+    assert executed_modes(model, 6) == [1] * 6
+    # A new episode has no tail: the first plan is the critic's choice again.
+    two_mode_candidates(model, up_first=False)
+    assert executed_modes(model, 2) == [-1, -1]
+
+
+def test_coherence_keep_fraction_is_saved_and_checked(tmp_path):
+    model = make_model(
+        CoQL, NAVIGATION_ENV_ID, navigation_dataset(), chunk_size=4, n_action_steps=2,
+        policy_kwargs={"coherence_keep_fraction": 0.25},
+    )
+    model.save(tmp_path / "coherent")
+    assert CoQL.load(tmp_path / "coherent").policy.coherence_keep_fraction == 0.25
+    with pytest.raises(ValueError, match="coherence_keep_fraction must lie in"):
+        make_model(
+            CoQL, NAVIGATION_ENV_ID, navigation_dataset(), chunk_size=4, policy_kwargs={"coherence_keep_fraction": 0.0}
+        )

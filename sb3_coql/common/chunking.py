@@ -60,3 +60,21 @@ def pop_next_actions(queue: np.ndarray, remaining: np.ndarray) -> tuple[np.ndarr
     shifted = np.zeros_like(queue)
     shifted[:, :-1] = queue[:, 1:]
     return actions, (shifted, remaining - 1)
+
+
+def most_coherent_candidates(candidates: th.Tensor, tails: th.Tensor, n_keep: int) -> th.Tensor:
+    """
+    The ``n_keep`` candidate chunks whose first actions are closest to the previous chunk's unexecuted ones:
+    backward coherence (Bidirectional Decoding, Liu et al. 2024), so that a replan keeps the mode being executed
+    instead of switching between modes the critic cannot tell apart (e.g. the two slits of the navigation task).
+
+    :param candidates: flat candidate chunks, shape (batch, N, H * action_dim), in [-1, 1]
+    :param tails: the previous chunk's H - k actions not executed, shape (batch, H - k, action_dim), which the new
+        chunk's first H - k actions replace
+    :param n_keep: how many candidates to keep per observation, 1 <= n_keep <= N
+    :return: the kept candidates, shape (batch, n_keep, H * action_dim), closest first
+    """
+    overlap = tails.flatten(1)
+    distances = (candidates[..., : overlap.shape[1]] - overlap[:, None]).pow(2).sum(dim=-1)
+    index = distances.topk(n_keep, dim=1, largest=False).indices
+    return th.gather(candidates, 1, index.unsqueeze(-1).expand(-1, -1, candidates.shape[-1]))

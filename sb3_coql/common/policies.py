@@ -12,7 +12,13 @@ from stable_baselines3.common.preprocessing import get_action_dim, get_flattened
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_coql.common.chunking import ChunkState, copy_chunk_state, pop_next_actions, resolve_n_action_steps
+from sb3_coql.common.chunking import (
+    ChunkState,
+    copy_chunk_state,
+    most_coherent_candidates,
+    pop_next_actions,
+    resolve_n_action_steps,
+)
 from sb3_coql.common.critics import EnsembleCritic, ValueNetwork, twin_q_min
 from sb3_coql.common.diffusion import BetaScheduleName, DiffusionSchedule, NoisePredictionNetwork
 from sb3_coql.common.selection import select_by_energy
@@ -191,6 +197,12 @@ class DiffusionPolicy(OfflinePolicy):
     :param time_embedding_dim: size of the diffusion-step embedding
     :param chunk_size: H, the number of consecutive actions denoised (and scored) as one chunk; 1 is single actions
     :param n_action_steps: k <= H, the actions of each chosen chunk executed before replanning (default: H)
+    :param coherence_keep_fraction: with chunks and k < H, at every replan within an episode, keep only this share
+        of the N candidate chunks, those whose first H - k actions are closest to the previous chunk's unexecuted
+        ones, and select among them (backward coherence, Bidirectional Decoding, Liu et al. 2024). It keeps the mode
+        being executed where the critic cannot tell modes apart, so that the arg-max does not switch between them
+        at every replan (README, "Mode switching between replans"). 1 (default) keeps every candidate, as before;
+        it can be changed on a loaded model (``model.policy.coherence_keep_fraction = 0.25``)
     :param n_inference_steps: denoiser calls per sampled action in ``predict``: None (default) is T, the whole
         DDPM chain; fewer than T samples by DDIM over that many evenly strided steps of the trained chain, without
         retraining. Saved with the model; it can be changed on a loaded model (``model.policy.n_inference_steps = 2``)
@@ -215,10 +227,16 @@ class DiffusionPolicy(OfflinePolicy):
         time_embedding_dim: int = 16,
         chunk_size: int = 1,
         n_action_steps: int | None = None,
+        coherence_keep_fraction: float = 1.0,
         n_inference_steps: int | None = None,
         use_actor_target: bool = False,
         **kwargs: Any,
     ):
+        if not 0.0 < coherence_keep_fraction <= 1.0:
+            raise ValueError(
+                f"coherence_keep_fraction must lie in (0, 1] (1: keep every candidate), got {coherence_keep_fraction}"
+            )
+        self.coherence_keep_fraction = coherence_keep_fraction
         self.use_actor_target = use_actor_target
         self.n_action_steps = resolve_n_action_steps(chunk_size, n_action_steps)
         self.chunk_size = chunk_size
@@ -280,6 +298,7 @@ class DiffusionPolicy(OfflinePolicy):
             time_embedding_dim=self.time_embedding_dim,
             chunk_size=self.chunk_size,
             n_action_steps=self.n_action_steps,
+            coherence_keep_fraction=self.coherence_keep_fraction,
             n_inference_steps=self.n_inference_steps,
             use_actor_target=self.use_actor_target,
         )
@@ -357,14 +376,51 @@ class DiffusionPolicy(OfflinePolicy):
         queue, remaining = copy_chunk_state(state, n_envs, self.chunk_size, self.env_action_dim, episode_start)
         replan = np.flatnonzero(remaining <= 0)
         if len(replan) > 0:
-            queue[replan] = self._plan_chunks(obs_tensor[th.as_tensor(replan, device=obs_tensor.device)], deterministic)
+            # The previous chunk's unexecuted actions (its last H - k) continue the same episode only when a state
+            # was passed and the episode did not just start.
+            continuing = np.full(n_envs, state is not None)
+            if episode_start is not None:
+                continuing &= ~np.asarray(episode_start, bool).reshape(-1)
+            queue[replan] = self._plan_chunks(
+                obs_tensor[th.as_tensor(replan, device=obs_tensor.device)],
+                deterministic,
+                tails=queue[replan, : self.chunk_size - self.n_action_steps],
+                continuing=continuing[replan],
+            )
             remaining[replan] = self.n_action_steps
         actions, next_state = pop_next_actions(queue, remaining)
         actions = self.unscale_action(actions.reshape((-1, *self.action_space.shape)))  # type: ignore[misc]
         return (actions if vectorized_env else actions.squeeze(axis=0)), next_state
 
-    def _plan_chunks(self, observation: th.Tensor, deterministic: bool) -> np.ndarray:
-        """The selected chunk of every observation, shape (batch, H, env_action_dim), in [-1, 1]."""
+    def _plan_chunks(
+        self, observation: th.Tensor, deterministic: bool, tails: np.ndarray, continuing: np.ndarray
+    ) -> np.ndarray:
+        """
+        The selected chunk of every observation, shape (batch, H, env_action_dim), in [-1, 1].
+
+        :param tails: the previous chunk's unexecuted actions of every observation, (batch, H - k, env_action_dim)
+        :param continuing: per observation, whether ``tails`` belong to its episode (``coherence_keep_fraction``)
+        """
         with th.no_grad():
-            chunks = self._predict(observation, deterministic=deterministic)
+            coherent = self.coherence_keep_fraction < 1.0 and self.use_critic and tails.shape[1] > 0
+            if not coherent or not continuing.any():
+                chunks = self._predict(observation, deterministic=deterministic)
+            else:
+                chunks = self._select_coherent(observation, deterministic, th.as_tensor(tails), continuing)
         return chunks.cpu().numpy().reshape(-1, self.chunk_size, self.env_action_dim)
+
+    def _select_coherent(
+        self, observation: th.Tensor, deterministic: bool, tails: th.Tensor, continuing: np.ndarray
+    ) -> th.Tensor:
+        """Selection among the most coherent candidates where an episode continues, among all of them elsewhere."""
+        features = self.observation_features(observation)
+        generator = self.sampling_generator()
+        candidates = self.sample_candidates(features, generator)
+        chosen = th.empty(candidates.shape[0], candidates.shape[2], device=candidates.device)
+        rows = th.as_tensor(continuing, device=candidates.device)
+        if not rows.all():
+            chosen[~rows] = self.select_action(features[~rows], candidates[~rows], deterministic, generator)
+        n_keep = max(1, round(self.coherence_keep_fraction * candidates.shape[1]))
+        coherent = most_coherent_candidates(candidates[rows], tails.to(candidates.device)[rows], n_keep)
+        chosen[rows] = self.select_action(features[rows], coherent, deterministic, generator)
+        return chosen
