@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_coql.envs.navigation import optimal_return
 from sb3_coql.files import atomic_write_text
 
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
@@ -75,8 +76,8 @@ ENV_ID = "sb3_coql/Navigation-v0"
 DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
 SWEEP_DATASET = "navigation/noisy-v1"
 # The best return any policy can reach from the start (26 steps at the action box's full speed, the last one onto
-# the goal). Hard-coded until sb3_coql exports it with the v1 datasets; then import it from there.
-OPTIMAL_RETURN = -25.0
+# the goal): nav-opt's demonstrations, proven minimal in tests/test_navigation.py.
+OPTIMAL_RETURN = optimal_return()
 NAVIGATION_RESULTS = RESULTS / "navigation"
 TABLES = ("single", "chunked", "chunk-sweep")
 SWEEP_CHUNK_SIZES = (1, 2, 4, 8)

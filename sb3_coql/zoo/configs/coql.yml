@@ -8,7 +8,8 @@ sb3_coql/Navigation-v0:
   policy: MlpPolicy
   dataset: navigation/noisy-v1
   # Measured here: at 3e-4 the diffusion policy is still blurry after 10k steps (0% success); at 1e-3
-  # both seeds tried reach the goal in every evaluation episode at 10k (benchmarks/results/navigation_*).
+  # both seeds tried reach the goal in every evaluation episode at 10k (measured on the v0 data, 2026-12-13;
+  # the v1 tables: benchmarks/results/navigation/).
   learning_rate: 0.001
 
 sb3_coql/Bandit-v0:
