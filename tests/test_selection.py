@@ -103,6 +103,7 @@ def test_raw_selection_is_unchanged_by_the_option():
 
 
 def test_default_is_the_raw_softmax():
+    """Chosen by benchmarks/results/selection_scale.md (DiffusionPolicy's docstring says why)."""
     assert inspect.signature(DiffusionPolicy.__init__).parameters["standardize_selection"].default is False
     for algo_class in SELECTING_ALGORITHMS:
         assert inspect.signature(algo_class.__init__).parameters["standardize_selection"].default is False, algo_class

@@ -193,7 +193,12 @@ class DiffusionPolicy(OfflinePolicy):
         on one dataset and nearly uniform on another. z is invariant to any positive affine transform of Q, so the
         same temperature means the same sharpness for every reward scale. Equal scores give a uniform choice. It
         can be changed on a loaded model (``model.policy.standardize_selection = True``); the arg-max
-        (``deterministic=True``) does not depend on it
+        (``deterministic=True``) does not depend on it. Off by default, from benchmarks/selection_scale.py
+        (navigation/noisy-v1, CoQL at reward_scale 1, 10 and normalize_returns, IDQL, 4000 steps, 2 seeds, 20
+        episodes): it keeps the same sharpness at every scale, but standardising each state divides away how much
+        more the critic separates the candidates in one state than in another, and at reward_scale 1 it succeeded
+        less than the raw softmax at T = 1 (0.36 against 0.70). For rewards not of unit order use it with
+        ``selection_temperature=0.3``, its best measured temperature (0.59 against 0.03 at scale 10)
     :param time_embedding_dim: size of the diffusion-step embedding
     :param chunk_size: H, the number of consecutive actions denoised (and scored) as one chunk; 1 is single actions
     :param n_action_steps: k <= H, the actions of each chosen chunk executed before replanning (default: H)
