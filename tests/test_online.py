@@ -1,6 +1,7 @@
 """
 Offline-to-online fine-tuning (``learn(online=True)``): SB3's own rollout loop and replay buffer, batches that mix
-offline and online data in the documented ratio, exact resume, VecEnvs, and the offline dataset left untouched.
+offline and online data in the documented ratio (fixed, appended or following the buffer's growth), the warm-up the
+offline policy collects, exact resume, VecEnvs, and the offline dataset left untouched.
 """
 
 import hashlib
@@ -12,6 +13,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import LinearSchedule
 
 from sb3_coql import IQL, CoQL, DiffusionBC
 from tests.algorithm_cases import ALGORITHM_CASES, AlgorithmCase, cases
@@ -106,9 +108,29 @@ def test_without_a_ratio_online_transitions_are_appended_to_the_offline_data():
     assert share == pytest.approx(0.5, abs=0.03)
 
 
+def test_a_ratio_schedule_follows_the_online_buffers_growth():
+    """
+    A schedule of the offline share is called with the buffer's free capacity 1 - n_online / buffer_size:
+    LinearSchedule(1.0, 0.5, 0.5) falls from all offline to 50/50 while the buffer fills its first half, then stays.
+    """
+    schedule = LinearSchedule(1.0, 0.5, 0.5)
+    capacity = 8 * HORIZON
+    model = make(IQL_CASE, ReachEnv(), offline_dataset(), offline_data_ratio=schedule, buffer_size=capacity)
+    model.learn(2 * HORIZON, online=True)  # a quarter of the buffer: offline share 1 - 0.5 * 0.25 / 0.5 = 0.75
+    assert offline_rows(model, 64) == round(schedule(1 - 2 * HORIZON / capacity) * 64) == 48
+    model.learn(4 * HORIZON, online=True, reset_num_timesteps=False)  # three quarters: past the ramp
+    assert model.replay_buffer.pos == 6 * HORIZON
+    assert offline_rows(model, 64) == round(schedule(1 - 6 * HORIZON / capacity) * 64) == 32
+
+
 def test_the_ratio_must_be_a_share():
     with pytest.raises(ValueError, match=r"offline_data_ratio must lie in \[0, 1\]"):
         make(IQL_CASE, ReachEnv(), offline_dataset(), offline_data_ratio=1.5)
+    with pytest.raises(ValueError, match=r"offline_data_ratio must lie in \[0, 1\]"):
+        make(IQL_CASE, ReachEnv(), offline_dataset(), offline_data_ratio="proportional")
+    model = make(IQL_CASE, ReachEnv(), offline_dataset(), offline_data_ratio=lambda free_capacity: 2.0)
+    with pytest.raises(ValueError, match=r"returned 2.0 .* must return the offline share of the batch, in \[0, 1\]"):
+        model.learn(2, online=True)
 
 
 @pytest.mark.parametrize("algorithm", online_cases())
@@ -132,7 +154,7 @@ def test_online_data_enters_training_with_the_dataset_reward_transform():
     model = make(IQL_CASE, ReachEnv(), offline_dataset(), reward_scale=2.0, reward_bias=-1.0, offline_data_ratio=0.0)
     model.learn(HORIZON, online=True)
     batch = model._sample_training_batch(64)
-    stored = model.replay_buffer.rewards[: HORIZON, 0]
+    stored = model.replay_buffer.rewards[:HORIZON, 0]
     assert set(np.round(batch.returns.squeeze(1).numpy(), 5)) <= set(np.round(2.0 * stored - 1.0, 5))
     assert th.all(batch.bootstrap_discounts == model.gamma), "truncations (time limits) still bootstrap"
 
@@ -148,23 +170,109 @@ def test_vec_env_fine_tuning_fills_one_buffer_column_per_env(tmp_path):
     assert len(model.ep_info_buffer) == 6, "Monitor's episodes are counted as SB3 counts them"
 
 
-def test_a_resumed_fine_tuning_run_equals_an_uninterrupted_one(tmp_path):
+def warm_up_by(actions: str):
+    """The model, set to collect its warm-up with ``actions`` (an attribute read when ``learn(online=True)`` starts)."""
+
+    def setting(model):
+        model.warmup_actions = actions
+        return model
+
+    return setting
+
+
+def stored_actions(model, n: int) -> np.ndarray:
+    """The first ``n`` actions of the (single-env) replay buffer, in the env's action space."""
+    return model.policy.unscale_action(model.replay_buffer.actions[:n, 0])
+
+
+def uniform_actions(seed: int, n: int) -> np.ndarray:
+    """What SB3's warm-up takes: ``action_space.sample()``, the space seeded with the model's seed."""
+    space = ReachEnv().action_space
+    space.seed(seed)
+    return np.array([space.sample() for _ in range(n)])
+
+
+def predicted_actions(model, n: int) -> np.ndarray:
+    """``predict(obs, deterministic=False)`` along ReachEnv's episodes (deterministic resets), as SB3 calls it."""
+    env, actions = ReachEnv(), []
+    obs, _ = env.reset()
+    for _ in range(n):
+        action, _ = model.predict(obs[None], deterministic=False)
+        actions.append(action[0])
+        obs, _, terminated, truncated, _ = env.step(action[0])
+        if terminated or truncated:
+            obs, _ = env.reset()
+    return np.array(actions)
+
+
+@pytest.mark.parametrize("algorithm", online_cases())
+def test_the_offline_policy_collects_the_warm_up_without_updating(algorithm):
+    """warmup_actions="policy" (the default): during learning_starts the policy acts as predict(deterministic=False)."""
+    data = offline_dataset()
+    digest = {key: hashlib.sha256(value.tobytes()).hexdigest() for key, value in data.items()}
+    model, twin = (make(algorithm, ReachEnv(), data, learning_starts=3 * HORIZON) for _ in range(2))
+    for offline in (model, twin):
+        offline.learn(10)
+    offline_policy = {name: value.clone() for name, value in model.policy.state_dict().items()}
+    assert model.warmup_actions == "policy"
+    model.learn(3 * HORIZON, online=True)
+    assert model._n_updates == 10, "learning_starts keeps SB3's meaning: no gradient step during the warm-up"
+    for name, value in model.policy.state_dict().items():
+        th.testing.assert_close(value, offline_policy[name], rtol=0, atol=0, msg=name)
+    actions = stored_actions(model, 3 * HORIZON)
+    np.testing.assert_allclose(actions, predicted_actions(twin, 3 * HORIZON), rtol=0, atol=1e-6)
+    assert not np.allclose(actions, uniform_actions(0, 3 * HORIZON), atol=1e-3), "not SB3's uniform warm-up"
+    assert {key: hashlib.sha256(value.tobytes()).hexdigest() for key, value in data.items()} == digest
+
+
+def test_a_random_warm_up_takes_sb3s_uniform_actions():
+    model = warm_up_by("random")(make(IQL_CASE, ReachEnv(), offline_dataset(), learning_starts=3 * HORIZON))
+    model.learn(10)
+    model.learn(4 * HORIZON, online=True)
+    warm_up = stored_actions(model, 3 * HORIZON)
+    np.testing.assert_allclose(warm_up, uniform_actions(0, 3 * HORIZON), rtol=0, atol=1e-6)
+    assert model._n_updates == 10 + HORIZON, "updates start after learning_starts, as in SAC"
+
+
+def test_an_unknown_warm_up_is_refused_with_the_choices():
+    model = warm_up_by("expert")(make(IQL_CASE, ReachEnv(), offline_dataset()))
+    with pytest.raises(ValueError, match=r"warmup_actions must be one of \('policy', 'random'\), got 'expert'"):
+        model.learn(5, online=True)
+
+
+RESUMED_SETTINGS = {
+    "defaults": ({}, lambda model: model),
+    # The save falls inside the warm-up, and the ratio still ramps: both must continue where they stopped.
+    "policy-warm-up-and-schedule": (
+        {"learning_starts": 3 * HORIZON, "offline_data_ratio": LinearSchedule(1.0, 0.5, 1.0), "buffer_size": 50},
+        warm_up_by("policy"),
+    ),
+    "random-warm-up": ({"learning_starts": 3 * HORIZON}, warm_up_by("random")),
+}
+
+
+@pytest.mark.parametrize("settings", RESUMED_SETTINGS.values(), ids=RESUMED_SETTINGS)
+def test_a_resumed_fine_tuning_run_equals_an_uninterrupted_one(settings, tmp_path):
     """save + save_replay_buffer + load + load_replay_buffer in the middle repeats the uninterrupted run exactly."""
     data = offline_dataset()
-    uninterrupted = make(COQL_CASE, ReachEnv(), data)
+    constructor_settings, warm_up = settings
+    uninterrupted = warm_up(make(COQL_CASE, ReachEnv(), data, **constructor_settings))
     uninterrupted.learn(10)
     uninterrupted.learn(4 * HORIZON, online=True)
 
-    first_half = make(COQL_CASE, ReachEnv(), data)
+    first_half = warm_up(make(COQL_CASE, ReachEnv(), data, **constructor_settings))
     first_half.learn(10)
     first_half.learn(2 * HORIZON, online=True)  # stops at an episode boundary: the env's state is its reset state
     first_half.save(tmp_path / "model")
     first_half.save_replay_buffer(tmp_path / "buffer")
     resumed = CoQL.load(tmp_path / "model", env=ReachEnv(), dataset=data)
     resumed.load_replay_buffer(tmp_path / "buffer")
+    assert resumed.warmup_actions == first_half.warmup_actions
+    assert repr(resumed.offline_data_ratio) == repr(first_half.offline_data_ratio)
     resumed.learn(2 * HORIZON, online=True, reset_num_timesteps=False)
 
     assert resumed.num_timesteps == uninterrupted.num_timesteps
+    assert resumed._n_updates == uninterrupted._n_updates
     np.testing.assert_array_equal(resumed.replay_buffer.actions, uninterrupted.replay_buffer.actions)
     for name, expected in uninterrupted.policy.state_dict().items():
         th.testing.assert_close(resumed.policy.state_dict()[name], expected, rtol=0, atol=0, msg=name)
@@ -193,10 +301,14 @@ def test_fine_tuning_improves_on_a_bad_offline_policy():
     assert mean_return(model) > offline_return + 1.0
 
 
-def test_diffusion_bc_and_chunked_models_are_refused_with_the_reason():
+@pytest.mark.parametrize("warmup_actions", ["policy", "random"])
+def test_diffusion_bc_and_chunked_models_are_refused_with_the_reason(warmup_actions):
     with pytest.raises(ValueError, match="reads no rewards"):
         behaviour_cloning = DiffusionBC("MlpPolicy", ReachEnv(), offline_dataset(), policy_kwargs=SMALL_NETWORKS)
         behaviour_cloning.learn(5, online=True)
     chunked = CoQL("MlpPolicy", ReachEnv(), dataset=offline_dataset(), policy_kwargs=SMALL_NETWORKS, chunk_size=2)
+    chunked.learning_starts = 10  # a warm-up would not act before the refusal either
+    warm_up_by(warmup_actions)(chunked)
     with pytest.raises(ValueError, match="chunk_size=2 cannot be fine-tuned online"):
         chunked.learn(5, online=True)
+    assert chunked.replay_buffer is None

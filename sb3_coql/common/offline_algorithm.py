@@ -4,13 +4,15 @@
 import math
 import sys
 import time
-from typing import Any, ClassVar, TypeVar
+from collections.abc import Callable
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import recursive_getattr
@@ -25,6 +27,11 @@ from sb3_coql.common.type_aliases import TrainingBatch
 from sb3_coql.datasets import DatasetError, DatasetSource, OfflineData, load_offline_data, resolve_env
 
 SelfOfflineAlgorithm = TypeVar("SelfOfflineAlgorithm", bound="OfflineAlgorithm")
+# What acts in the env during the first ``learning_starts`` steps of online fine-tuning (see ``warmup_actions``).
+WarmupActions = Literal["policy", "random"]
+WARMUP_ACTIONS: tuple[WarmupActions, ...] = ("policy", "random")
+# The offline share of each batch: a fixed share, None (uniform over both), or a schedule of the online buffer.
+OfflineDataRatio = float | None | Callable[[float], float]
 
 
 def cosine_decay(step: int, decay_steps: int) -> float:
@@ -41,6 +48,8 @@ def cosine_decay(step: int, decay_steps: int) -> float:
 
 # IQL (Kostrikov et al. 2022) rescales locomotion rewards so that the dataset's returns span this range.
 IQL_RETURN_RANGE = 1000.0
+
+
 class TrainingDivergedError(FloatingPointError, ValueError):
     """
     A loss became NaN or inf; the message names the loss and the gradient step.
@@ -48,6 +57,27 @@ class TrainingDivergedError(FloatingPointError, ValueError):
     It is also a ``ValueError`` so that hyperparameter searches that prune failed trials on ``ValueError``
     (rl_zoo3's ``--optimize``) prune a diverging trial instead of stopping the whole worker.
     """
+
+
+def check_offline_data_ratio(ratio: OfflineDataRatio) -> None:
+    """Raise if ``ratio`` is none of the forms ``offline_data_ratio`` takes."""
+    if ratio is None or callable(ratio):
+        return
+    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0.0 <= ratio <= 1.0:
+        raise ValueError(
+            f"offline_data_ratio must lie in [0, 1] (the share of each batch drawn from the offline data), be None "
+            f"(uniform over offline and online data) or be a schedule such as LinearSchedule(1.0, 0.5, 0.1), "
+            f"got {ratio!r}"
+        )
+
+
+def check_warmup_actions(warmup_actions: str) -> None:
+    """Raise if ``warmup_actions`` is not one of :data:`WARMUP_ACTIONS`."""
+    if warmup_actions not in WARMUP_ACTIONS:
+        raise ValueError(
+            f"warmup_actions must be one of {WARMUP_ACTIONS}, got {warmup_actions!r}: 'policy' lets the offline policy "
+            "act during the first learning_starts env steps, 'random' takes SB3's uniformly random actions (as SAC)."
+        )
 
 
 class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
@@ -68,7 +98,8 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     (``collect_rollouts``): ``total_timesteps`` counts env steps, ``train_freq``, ``gradient_steps`` and
     ``learning_starts`` mean what they mean in SAC, transitions go into SB3's ``ReplayBuffer`` (``self.replay_buffer``,
     saved with ``save_replay_buffer``), and every batch mixes the offline data (``self.offline_buffer``, never
-    modified) with the online data in the ratio ``offline_data_ratio``.
+    modified) with the online data in the ratio ``offline_data_ratio``. During the first ``learning_starts`` env steps
+    (no gradient step yet, as in SAC) the offline policy itself collects, unless ``warmup_actions="random"``.
 
     :param policy: The policy model to use (MlpPolicy)
     :param env: The environment used for evaluation and for its spaces (if registered in Gym, can be str).
@@ -81,13 +112,25 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     :param tau: the soft update coefficient of the target critic ("Polyak update", between 0 and 1)
     :param gamma: the discount factor
     :param buffer_size: online fine-tuning only: size of the replay buffer of online transitions
-    :param learning_starts: online fine-tuning only: env steps with uniformly random actions before the policy acts
-        and gradient steps start (SAC's meaning; 0 keeps the offline policy acting from the first step)
+    :param learning_starts: online fine-tuning only: env steps collected before the first gradient step (SAC's
+        meaning); what acts during them is ``warmup_actions``
+    :param warmup_actions: online fine-tuning only: what acts during the first ``learning_starts`` env steps.
+        ``"policy"`` (the default): the offline policy explores as ``predict(obs, deterministic=False)`` does (the
+        stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
+        uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
+        the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
+        a behaviour it never shows (the offline data already holds the behaviour policy's)
     :param train_freq: online fine-tuning only: update every ``train_freq`` env steps, or ``(n, "episode")``
     :param gradient_steps: online fine-tuning only: gradient steps after each rollout (-1: as many as env steps)
     :param offline_data_ratio: share of every batch drawn from the offline dataset once online data exists:
         0.5 is RLPD's symmetric sampling (the default); ``None`` samples uniformly over the union of both, which is
-        IQL's fine-tuning (online transitions appended to the offline data)
+        IQL's fine-tuning (online transitions appended to the offline data); or a schedule of the share that follows
+        the online buffer's growth: SB3's ``LinearSchedule`` (or any function) called, as SB3 calls learning-rate
+        schedules, with a value going from 1 to 0, here the replay buffer's free capacity
+        ``1 - n_online / buffer_size``. ``LinearSchedule(1.0, 0.5, 0.1)`` starts all offline and reaches 50/50 once
+        the buffer holds ``0.1 * buffer_size`` transitions, so the first updates do not draw half of every batch
+        from a handful of online transitions. It counts transitions held, not a ``learn`` call's progress, so split
+        and resumed runs mix as one run does
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
     :param reward_scale: every reward is replaced by ``reward_scale * r + reward_bias`` for training
     :param reward_bias: see ``reward_scale`` (IQL uses -1 on AntMaze)
@@ -107,6 +150,8 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     # The online transitions of ``learn(online=True)`` (None until then), in SB3's own buffer.
     replay_buffer: ReplayBuffer | None
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
+    # Models saved before the option existed load with the default.
+    warmup_actions: WarmupActions = "policy"
     # Whether online data can improve the algorithm (DiffusionBC reads no rewards, so it cannot).
     supports_online_finetuning: ClassVar[bool] = True
     # H and k of action chunking (Section 4.3): the algorithms with chunked diffusion policies (CoQL, IDQL,
@@ -130,7 +175,8 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         learning_starts: int = 0,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
-        offline_data_ratio: float | None = 0.5,
+        offline_data_ratio: OfflineDataRatio = 0.5,
+        warmup_actions: WarmupActions = "policy",
         normalize_observations: bool = True,
         reward_scale: float = 1.0,
         reward_bias: float = 0.0,
@@ -142,11 +188,8 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        if offline_data_ratio is not None and not 0.0 <= offline_data_ratio <= 1.0:
-            raise ValueError(
-                f"offline_data_ratio must lie in [0, 1] (the share of each batch drawn from the offline data) or be "
-                f"None (uniform over offline and online data), got {offline_data_ratio}"
-            )
+        check_offline_data_ratio(offline_data_ratio)
+        check_warmup_actions(warmup_actions)
         offline_data = load_offline_data(dataset) if dataset is not None else None
         env = resolve_env(env, offline_data)
         super().__init__(
@@ -175,6 +218,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         self.reward_bias = reward_bias
         self.normalize_returns = normalize_returns
         self.offline_data_ratio = offline_data_ratio
+        self.warmup_actions = warmup_actions
         self.offline_buffer = None
         self._online = False
         self._offline_data = offline_data
@@ -186,7 +230,12 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self._convert_train_freq()
+        # A loaded model that has trained continues its run: the action space's generator (SB3's uniform warm-up
+        # actions, saved with the space) goes on where it was saved instead of restarting from the seed.
+        action_generator = self.action_space._np_random if self.num_timesteps > 0 else None
         self.set_random_seed(self.seed)
+        if action_generator is not None:
+            self.action_space._np_random = action_generator
         self.policy = self.policy_class(
             self.observation_space,
             self.action_space,
@@ -362,6 +411,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         samples = [buffer.sample(n_offline, self.train_generator)] if n_offline > 0 else []
         if n_offline < batch_size:
             samples.append(self._sample_online(batch_size - n_offline))
+
         def joined(field: str) -> th.Tensor:
             parts = [getattr(sample, field) for sample in samples]
             return th.cat(parts) if len(parts) > 1 else parts[0]
@@ -396,13 +446,33 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
             return 0
         return (self.replay_buffer.buffer_size if self.replay_buffer.full else self.replay_buffer.pos) * self.n_envs
 
+    def _offline_share(self) -> float | None:
+        """
+        The share of the next batch drawn from the offline data once online data exists, or None (uniform over
+        both); a schedule is called with the online buffer's free capacity, 1 (empty) to 0 (full).
+        """
+        ratio = self.offline_data_ratio
+        if not callable(ratio):
+            return ratio
+        assert self.replay_buffer is not None
+        capacity = self.replay_buffer.buffer_size * self.n_envs
+        free_capacity = 1.0 - self._n_online_transitions() / capacity
+        share = float(ratio(free_capacity))
+        if not 0.0 <= share <= 1.0:
+            raise ValueError(
+                f"offline_data_ratio's schedule {ratio!r} returned {share} at free capacity {free_capacity:.4f}: "
+                "it must return the offline share of the batch, in [0, 1]."
+            )
+        return share
+
     def _n_offline_samples(self, batch_size: int) -> int:
         """How many rows of the next batch come from the offline data: all of them until online data exists."""
         n_online = self._n_online_transitions()
         if n_online == 0:
             return batch_size
-        if self.offline_data_ratio is not None:
-            return round(self.offline_data_ratio * batch_size)
+        share = self._offline_share()
+        if share is not None:
+            return round(share * batch_size)
         # Uniform over the union: each row is offline with probability N_offline / (N_offline + N_online).
         n_offline = self._require_offline_buffer().n_transitions
         draws = th.rand(batch_size, device=self.device, generator=self.train_generator)
@@ -440,6 +510,9 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         self._update_learning_rate(self._optimizers())
         if self.actor_lr_decay:
             self._decay_actor_learning_rate()
+        if self._online and self.offline_data_ratio is not None:
+            # A schedule changes the share as the buffer grows: the log shows where it stands.
+            self.logger.record("train/offline_data_ratio", self._offline_share())
         for _ in range(gradient_steps):
             losses = self._train_step(self._sample_training_batch(batch_size))
             self._n_updates += 1
@@ -518,6 +591,9 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
                 "from windows of whole episodes, which SB3's replay buffer does not keep. Fix: fine-tune a model "
                 "trained with chunk_size=1."
             )
+        # Checked again here: both are attributes a user may change between learn calls, as learning_starts.
+        check_offline_data_ratio(self.offline_data_ratio)
+        check_warmup_actions(self.warmup_actions)
         if self.replay_buffer is None:
             self.replay_buffer = ReplayBuffer(
                 self.buffer_size,
@@ -539,6 +615,26 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
             )
         finally:
             self._online = False
+
+    def _sample_action(
+        self,
+        learning_starts: int,
+        action_noise: ActionNoise | None = None,
+        n_envs: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        SB3's exploration step, except that with ``warmup_actions="policy"`` the policy also acts during the first
+        ``learning_starts`` env steps (``predict(obs, deterministic=False)``, SB3's own call after the warm-up).
+
+        :param learning_starts: SB3's warm-up length; the first update still waits for ``self.learning_starts``
+        :param action_noise: added to the scaled action, as in SB3 (None here unless a user sets one)
+        :param n_envs: number of envs stepping together
+        :return: the action to take in the env and the scaled action stored in the replay buffer
+        """
+        if self.warmup_actions == "policy":
+            # Only SB3's choice of uniform actions reads this argument; its update schedule reads the attribute.
+            learning_starts = 0
+        return super()._sample_action(learning_starts, action_noise, n_envs)
 
     def _dump_logs(self) -> None:
         """Write the training statistics gathered since the last dump."""
