@@ -1,8 +1,9 @@
 """
 The baselines as their authors' code runs them (issue 14), one test per difference that was fixed: Diffusion-QL's
-fixed critic rate and standardised pen rewards, raw observations, IQL's actor dropout on Adroit and Kitchen, EDP's IQL
-loss and [-1, 1] rewards, IDQL's EMA sampler, LN-ResNet denoiser and batch; filtered behaviour cloning's data; and the
-Table-1 protocol (final and best evaluation, stochastic selection, bootstrap intervals, the medium budget).
+fixed critic rate and standardised pen rewards, raw observations, IQL's actor dropout on Adroit and Kitchen and its
+update order, EDP's IQL loss, [-1, 1] rewards, update order and per-network gradient clipping, IDQL's EMA sampler,
+LN-ResNet denoiser, batch, AdamW actor and LayerNorm V; filtered behaviour cloning's data; and the Table-1 protocol
+(final and best evaluation, stochastic selection, bootstrap intervals, the medium budget).
 """
 
 import importlib.util
@@ -19,6 +20,7 @@ from minari.data_collector.episode_buffer import EpisodeBuffer
 from torch import nn
 
 from sb3_coql import EDP, IDQL, IQL, CoQL, DiffusionBC, DiffusionQL
+from sb3_coql.common.critics import EnsembleCritic, clip_grad_norm_per_critic_
 from sb3_coql.common.diffusion import NoisePredictionNetwork
 from sb3_coql.common.hyperparameters import load_hyperparameters
 from sb3_coql.common.torch_layers import IDQL_LN_RESNET, ResidualBlock, build_denoiser
@@ -31,6 +33,23 @@ SHORT_CHAIN = {"n_diffusion_steps": 5, "beta_schedule": "vp"}
 # IDQL's LN-ResNet, narrower so that the tests stay fast; every other setting is IDQL's.
 SMALL_LN_RESNET = {"net_arch": {**IDQL_LN_RESNET, "hidden_dim": 32}}
 PEN, KITCHEN = "AdroitHandPen-v1", "FrankaKitchen-v1"
+
+
+def flat_parameters(module: nn.Module) -> th.Tensor:
+    return th.cat([parameter.detach().flatten() for parameter in module.parameters()])
+
+
+def record_optimizer_steps(model, names: tuple[str, ...], record) -> list[tuple[str, object]]:
+    """
+    Calls ``record(name)`` just before each step of the optimizer of ``model.<name>``, its gradients in place;
+    returns the (name, record's result) of every step, in the order they ran.
+    """
+    steps: list[tuple[str, object]] = []
+    for name in names:
+        getattr(model, name).optimizer.register_step_pre_hook(
+            lambda _optimizer, _args, _kwargs, name=name: steps.append((name, record(name)))
+        )
+    return steps
 
 
 # --- Diffusion-QL ---------------------------------------------------------------------------------------------
@@ -68,7 +87,12 @@ def test_reward_normalization_transforms_every_training_reward(
     algo_class, mode, expected, good_bad_env, good_bad_dataset
 ):
     model = make_model(
-        algo_class, good_bad_env, good_bad_dataset, reward_normalization=mode, reward_scale=2.0, reward_bias=0.5,
+        algo_class,
+        good_bad_env,
+        good_bad_dataset,
+        reward_normalization=mode,
+        reward_scale=2.0,
+        reward_bias=0.5,
         **SHORT_CHAIN,
     )
     rewards = good_bad_dataset["rewards"].astype(np.float64)
@@ -140,12 +164,37 @@ def test_iql_puts_dropout_in_its_actor_on_adroit_and_kitchen(env_id, good_bad_en
     assert th.equal(model.actor(features), model.actor(features))
 
 
+@pytest.mark.parametrize(
+    ("algo_class", "settings", "order"),
+    [
+        (IQL, {}, ["value_net", "actor", "critic"]),  # learner.py:32-39
+        (EDP, {"policy_improvement": "iql", **SHORT_CHAIN}, ["value_net", "actor", "critic"]),  # dql.py:601-646
+        (EDP, {"policy_improvement": "td3bc", **SHORT_CHAIN}, ["actor", "critic"]),  # dql.py:336-371
+    ],
+    ids=["iql", "edp-iql", "edp-td3bc"],
+)
+def test_iql_and_edp_step_the_actor_on_the_critics_of_the_last_update(
+    algo_class, settings, order, good_bad_env, good_bad_dataset
+):
+    """The actor's weights (IQL, EDP-IQL) read the target critic, and EDP-TD3's Q term the critic, not yet updated."""
+    model = make_model(algo_class, good_bad_env, good_bad_dataset, **settings)
+    critics = {"critic": model.critic, "critic_target": model.critic_target}
+    before = {name: flat_parameters(critic) for name, critic in critics.items()}
+    names = tuple(name for name in ("value_net", "actor", "critic") if name in order)
+    steps = record_optimizer_steps(
+        model, names, lambda _name: {name: th.equal(flat_parameters(c), before[name]) for name, c in critics.items()}
+    )
+    model.learn(1)
+    assert [name for name, _ in steps] == order
+    unchanged_at_actor_step = dict(steps)["actor"]
+    assert unchanged_at_actor_step == {"critic": True, "critic_target": True}
+    assert not th.equal(flat_parameters(model.critic_target), before["critic_target"])  # then Polyak-updated
+
+
 # --- EDP ---------------------------------------------------------------------------------------------------------
 
 
-def test_edps_iql_loss_is_the_denoising_loss_plus_awr_on_the_reconstructions_likelihood(
-    good_bad_env, good_bad_dataset
-):
+def test_edps_iql_loss_is_the_denoising_loss_plus_awr_on_the_reconstructions_likelihood(good_bad_env, good_bad_dataset):
     """diffusion/dql.py:575-599: L_D - E[min(exp(beta (Q - V)), 100) log N(a; a^_0, I)], a^_0 clipped to the box."""
     model = make_model(EDP, good_bad_env, good_bad_dataset, policy_improvement="iql", **SHORT_CHAIN)
     model.learn(5)
@@ -182,6 +231,62 @@ def test_edp_runs_its_iql_variant_on_rewards_mapped_onto_minus_one_one(env_id, g
     assert rewards.min().item() == pytest.approx(-1.0) and rewards.max().item() == pytest.approx(1.0)
 
 
+def test_per_critic_clipping_clips_each_twin_as_a_network_of_its_own():
+    """EDP clips qf1 and qf2 with an optimizer each (diffusion/dql.py:125-134, :162-167): a norm per twin."""
+    ensemble = EnsembleCritic(4, 2, [8], nn.ReLU, n_critics=2)
+    separate: list[list[nn.Parameter]] = [[], []]
+    for parameter in ensemble.parameters():
+        # The second twin's gradient is 30 times the first's: only it is clipped at 0.5.
+        parameter.grad = th.randn_like(parameter) * th.tensor([0.01, 0.3]).view(-1, *[1] * (parameter.dim() - 1))
+        for i, twin in enumerate(separate):
+            twin.append(nn.Parameter(th.zeros_like(parameter[i])))
+            twin[-1].grad = parameter.grad[i].clone()
+    norms = clip_grad_norm_per_critic_(ensemble, 0.5)
+    expected = th.stack([th.nn.utils.clip_grad_norm_(twin, 0.5) for twin in separate])
+    th.testing.assert_close(norms, expected)
+    assert norms[0] < 0.5 < norms[1]
+    for i, twin in enumerate(separate):
+        for fused, alone in zip(ensemble.parameters(), twin, strict=True):
+            th.testing.assert_close(fused.grad[i], alone.grad)
+
+
+@pytest.mark.parametrize("policy_improvement", ["iql", "td3bc"])
+def test_edp_clips_the_gradient_of_every_network_on_its_own(policy_improvement, good_bad_env, good_bad_dataset):
+    """
+    EDP's every optimizer is clip_by_global_norm(gn) then Adam (diffusion/dql.py:125-134): the policy, V and each of
+    qf1 and qf2; Diffusion-QL's one clip over both twins (agents/ql_diffusion.py) would leave each below gn.
+    """
+    max_norm = 1e-3  # far below the gradients of a fresh network, so that every step is clipped
+    model = make_model(
+        EDP,
+        good_bad_env,
+        good_bad_dataset,
+        policy_improvement=policy_improvement,
+        max_grad_norm=max_norm,
+        **SHORT_CHAIN,
+    )
+
+    def gradient_norms(name: str) -> th.Tensor:
+        gradients = [parameter.grad for parameter in getattr(model, name).parameters() if parameter.grad is not None]
+        if name == "critic":  # one norm per twin: the first dimension of every ensemble tensor
+            return th.stack([g.flatten(start_dim=1).pow(2).sum(dim=1) for g in gradients]).sum(dim=0).sqrt()
+        return th.stack([g.pow(2).sum() for g in gradients]).sum().sqrt().reshape(1)
+
+    names = ("value_net", "actor", "critic") if policy_improvement == "iql" else ("actor", "critic")
+    steps = record_optimizer_steps(model, names, gradient_norms)
+    model.learn(3)
+    assert sorted({name for name, _ in steps}) == sorted(names) and len(steps) == 3 * len(names)
+    for name, norms in steps:
+        th.testing.assert_close(norms, th.full_like(norms, max_norm), rtol=1e-3, atol=0, msg=name)
+    # The option of no clipping stays; the gradients were far above max_norm.
+    model = make_model(
+        EDP, good_bad_env, good_bad_dataset, policy_improvement=policy_improvement, max_grad_norm=None, **SHORT_CHAIN
+    )
+    steps = record_optimizer_steps(model, names, gradient_norms)
+    model.learn(1)
+    assert all((norms > 10 * max_norm).all() for _, norms in steps)
+
+
 # --- IDQL --------------------------------------------------------------------------------------------------------
 
 
@@ -212,8 +317,76 @@ def test_idqls_zoo_entries_are_its_d4rl_runs(env_id):
     n_timesteps, settings = load_hyperparameters("idql", env_id)
     assert n_timesteps == settings["actor_lr_decay_steps"] == 3_000_000
     assert (settings["batch_size"], settings["actor_ema_tau"], settings["expectile"]) == (512, 0.001, 0.7)
-    assert settings["policy_kwargs"] == {"net_arch": IDQL_LN_RESNET}
+    # :43-44, ddpm_iql_learner.py:117-119 (the actor's optax.adamw, weight decay 1e-4 by default).
+    idql_networks = {"net_arch": IDQL_LN_RESNET, "value_layer_norm": True, "actor_weight_decay": 1e-4}
+    assert settings["policy_kwargs"] == idql_networks
     assert settings.get("normalize_returns", False) == (env_id == "Hopper-v5")
+
+
+def test_idqls_actor_trains_with_adamw_and_weight_decay_1e4_its_critics_with_adam(
+    tmp_path, good_bad_env, good_bad_dataset
+):
+    """ddpm_iql_learner.py:117-119 (optax.adamw, default weight decay 1e-4), :130 and :145 (optax.adam)."""
+    model = make_model(IDQL, good_bad_env, good_bad_dataset, learning_rate=1e-3)
+    assert type(model.critic.optimizer) is th.optim.Adam and type(model.value_net.optimizer) is th.optim.Adam
+    # Decoupled decay: with no gradient, one step multiplies every weight by 1 - lr * 1e-4 (Adam's moves nothing).
+    weights = flat_parameters(model.actor)
+    for parameter in model.actor.parameters():
+        parameter.grad = th.zeros_like(parameter)
+    model.actor.optimizer.step()
+    th.testing.assert_close(flat_parameters(model.actor), weights * (1 - 1e-3 * 1e-4), rtol=1e-7, atol=0)
+    assert not th.equal(flat_parameters(model.actor), weights)
+    model.learn(2)
+    model.save(tmp_path / "idql")
+    loaded = IDQL.load(tmp_path / "idql", env=good_bad_env, dataset=good_bad_dataset)
+    assert isinstance(loaded.actor.optimizer, th.optim.AdamW)
+    assert loaded.actor.optimizer.param_groups[0]["weight_decay"] == 1e-4
+    # 0 gives the actor the critics' optimizer; the navigation and bandit entries take it, as CoQL's Adam.
+    plain = make_model(IDQL, good_bad_env, good_bad_dataset, policy_kwargs={"actor_weight_decay": 0.0})
+    assert type(plain.actor.optimizer) is th.optim.Adam
+    for env_id in ("sb3_coql/Navigation-v0", "sb3_coql/Bandit-v0"):
+        assert load_hyperparameters("idql", env_id)[1]["policy_kwargs"] == {"actor_weight_decay": 0.0}
+    with pytest.raises(ValueError, match="Fix: actor_weight_decay=0"):
+        make_model(IDQL, good_bad_env, good_bad_dataset, policy_kwargs={"optimizer_class": th.optim.SGD})
+
+
+def pendulum_dataset(n_transitions: int = 256) -> dict[str, np.ndarray]:
+    """Random transitions in Pendulum-v1's spaces: 3-D observations, for a LayerNorm across them."""
+    rng = np.random.default_rng(0)
+    high = np.array([1.0, 1.0, 8.0], np.float32)
+    return {
+        "observations": rng.uniform(-high, high, (n_transitions, 3)).astype(np.float32),
+        "actions": rng.uniform(-2, 2, (n_transitions, 1)).astype(np.float32),
+        "rewards": rng.normal(size=n_transitions).astype(np.float32),
+        "next_observations": rng.uniform(-high, high, (n_transitions, 3)).astype(np.float32),
+        "terminals": np.zeros(n_transitions, bool),
+        "timeouts": np.arange(n_transitions) % 64 == 63,
+    }
+
+
+def test_idqls_value_network_normalises_its_input_with_a_layer_norm(tmp_path, good_bad_env, good_bad_dataset):
+    """ddpm_iql_learner.py:140-143, value_layer_norm=True (launcher :44): jaxrl5's MLP, LayerNorm first (mlp.py:34)."""
+    model = make_model(IDQL, "Pendulum-v1", pendulum_dataset(), policy_kwargs={"value_layer_norm": True})
+    layer_norm = model.value_net.net[0]
+    assert isinstance(layer_norm, nn.LayerNorm) and layer_norm.eps == 1e-6  # flax's epsilon
+    assert not any(isinstance(module, nn.LayerNorm) for module in model.critic.modules())  # Q has none (:126-128)
+    # V's optimizer is over the V that is used, LayerNorm included.
+    optimized = {id(parameter) for group in model.value_net.optimizer.param_groups for parameter in group["params"]}
+    assert optimized == {id(parameter) for parameter in model.value_net.parameters()}
+    # Each observation is normalised across its features: V cannot tell x from 2 x + 3.
+    features = th.randn(16, 3)
+    with th.no_grad():
+        th.testing.assert_close(model.value_net(2 * features + 3), model.value_net(features), rtol=1e-4, atol=1e-5)
+    model.learn(2)
+    model.save(tmp_path / "idql")
+    loaded = IDQL.load(tmp_path / "idql")
+    assert isinstance(loaded.value_net.net[0], nn.LayerNorm)
+    th.testing.assert_close(loaded.value_net(features), model.value_net(features))
+    # Without it V sees the observation's scale; over 2 features a LayerNorm would keep only their order.
+    plain = make_model(IDQL, "Pendulum-v1", pendulum_dataset())
+    assert not any(isinstance(module, nn.LayerNorm) for module in plain.value_net.modules())
+    with pytest.raises(ValueError, match=r"only their order.*Fix: value_layer_norm=False"):
+        make_model(IDQL, good_bad_env, good_bad_dataset, policy_kwargs={"value_layer_norm": True})
 
 
 def test_the_ln_resnet_has_idqls_layers():
@@ -436,8 +609,17 @@ def test_cells_are_means_over_seeds_with_bootstrap_intervals(runner):
     narrow = runner.bootstrap_interval([49.0, 50.0, 51.0])
     assert narrow[1] - narrow[0] < high - low
     results = [
-        {"dataset": "d", "label": "IQL", "seed": seed, "mean_normalized_score": final, "best_normalized_score": best,
-         "gradient_steps": 10, "eval_every": 5, "train_seconds": 1.0, "eval_seconds": 1.0}
+        {
+            "dataset": "d",
+            "label": "IQL",
+            "seed": seed,
+            "mean_normalized_score": final,
+            "best_normalized_score": best,
+            "gradient_steps": 10,
+            "eval_every": 5,
+            "train_seconds": 1.0,
+            "eval_seconds": 1.0,
+        }
         for seed, final, best in ((0, 40.0, 45.0), (1, 60.0, 70.0))
     ]
     report = runner.summarize(results, ["d"], (runner.Configuration("IQL", "iql"),))

@@ -7,6 +7,11 @@ import torch as th
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 
+from sb3_coql.common.torch_layers import FLAX_LAYER_NORM_EPS
+
+# torch's clip_grad_norm_ divides by norm + 1e-6, so a zero gradient stays zero.
+CLIP_EPS = 1e-6
+
 
 class EnsembleLinear(nn.Module):
     """
@@ -100,12 +105,61 @@ def twin_q_min(critic: EnsembleCritic, features: th.Tensor, actions: th.Tensor) 
     return critic.q_values(features, actions).min(dim=0).values
 
 
-class ValueNetwork(nn.Module):
-    """V_psi(s), trained as an expectile of Q over the dataset's actions (Eq. 6)."""
+def clip_grad_norm_per_critic_(critic: EnsembleCritic, max_norm: float) -> th.Tensor:
+    """
+    Clip the gradient of each critic of the ensemble to norm ``max_norm`` on its own, as ``clip_grad_norm_`` would
+    clip ``n_critics`` separate networks (EDP's code clips qf1 and qf2 each with its own optimizer,
+    diffusion/dql.py:125-134 and :162-167); one clip over the fused tensors would clip the twins' joint norm.
 
-    def __init__(self, features_dim: int, net_arch: list[int], activation_fn: type[nn.Module]):
+    :return: each critic's gradient norm before clipping, shape (n_critics,)
+    """
+    # Every tensor of the ensemble has the critic index as its first dimension.
+    gradients = [parameter.grad for parameter in critic.parameters() if parameter.grad is not None]
+    norms = th.stack([gradient.flatten(start_dim=1).pow(2).sum(dim=1) for gradient in gradients]).sum(dim=0).sqrt()
+    scale = (max_norm / (norms + CLIP_EPS)).clamp(max=1.0)
+    for gradient in gradients:
+        gradient.mul_(scale.view(-1, *([1] * (gradient.dim() - 1))))
+    return norms
+
+
+def critic_gradient_step(critic: EnsembleCritic, loss: th.Tensor, max_grad_norm: float | None = None) -> None:
+    """
+    One step of ``critic.optimizer`` on ``loss``, each critic's gradient clipped to ``max_grad_norm`` on its own
+    (:func:`clip_grad_norm_per_critic_`; None: no clipping).
+    """
+    assert critic.optimizer is not None
+    critic.optimizer.zero_grad()
+    loss.backward()
+    if max_grad_norm is not None:
+        clip_grad_norm_per_critic_(critic, max_grad_norm)
+    critic.optimizer.step()
+
+
+class ValueNetwork(nn.Module):
+    """
+    V_psi(s), trained as an expectile of Q over the dataset's actions (Eq. 6).
+
+    :param features_dim: size of the (flat) observation features
+    :param net_arch: hidden layer sizes
+    :param activation_fn: activation after every hidden layer
+    :param layer_norm: a LayerNorm of the input features before the first layer, as IDQL's V (jaxrl5/networks/mlp.py:
+        34-35 with ``use_layer_norm``); it normalises each observation across its own features, so it needs at
+        least 3 of them (over 2 it keeps only their order, over 1 nothing)
+    """
+
+    def __init__(
+        self, features_dim: int, net_arch: list[int], activation_fn: type[nn.Module], layer_norm: bool = False
+    ):
         super().__init__()
-        self.net = nn.Sequential(*create_mlp(features_dim, 1, net_arch, activation_fn))
+        if layer_norm and features_dim < 3:
+            raise ValueError(
+                f"A LayerNorm over {features_dim} observation feature(s) leaves V "
+                f"{'a constant' if features_dim == 1 else 'only their order'}: it normalises each observation across "
+                "its own features. Fix: value_layer_norm=False for observations of fewer than 3 dimensions."
+            )
+        self.layer_norm = layer_norm
+        input_layers = [nn.LayerNorm(features_dim, eps=FLAX_LAYER_NORM_EPS)] if layer_norm else []
+        self.net = nn.Sequential(*input_layers, *create_mlp(features_dim, 1, net_arch, activation_fn))
 
     def forward(self, features: th.Tensor) -> th.Tensor:
         return self.net(features)

@@ -7,10 +7,12 @@ from typing import Any, ClassVar, Literal
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import polyak_update
 
+from sb3_coql.common.critics import critic_gradient_step
 from sb3_coql.common.diffusion import BetaScheduleName, DiffusionSchedule
-from sb3_coql.common.iql_critic import train_iql_critic
-from sb3_coql.common.losses import advantage_weights, mean_denoising_loss
+from sb3_coql.common.iql_critic import train_iql_q, train_iql_value
+from sb3_coql.common.losses import advantage_weights, critic_loss, mean_denoising_loss
 from sb3_coql.common.type_aliases import NoisedPrediction, TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.datasets.offline_data import DatasetSource
@@ -80,8 +82,11 @@ class EDP(DiffusionQL):
     [256, 256, 256] (trainer.py:75-76, :88), 50 candidates at inference, chosen by a softmax over Q
     (trainer.py:106 and :154-172); raw observations (trainer.py:89, ``obs_norm=False``). The gradient-norm clip
     1.0 is Diffusion-QL's default (EDP's trainer takes 1 to 10 per dataset from Diffusion-QL's table,
-    trainer.py:222; the zoo configs hold it); on Kitchen and Adroit EDP maps the rewards onto [-1, 1]
-    (trainer.py:451-453, ``reward_normalization="min_max"`` in the zoo configs).
+    trainer.py:222; the zoo configs hold it); as EDP's code, it clips every network on its own: the actor, each
+    twin Q (not their joint norm) and, for "iql", V (every optimizer is ``clip_by_global_norm`` then Adam,
+    dql.py:125-134 and :136-172). On Kitchen and Adroit EDP maps the rewards onto [-1, 1] (trainer.py:451-453,
+    ``reward_normalization="min_max"`` in the zoo configs). Each update runs in the order of EDP's code: the actor
+    first, on the critics of the last update (dql.py:336-359 for "td3bc"; :601-634 for "iql", after V).
 
     :param policy: The policy model to use (MlpPolicy)
     :param env: The environment for spaces and evaluation (if registered in Gym, can be str);
@@ -115,7 +120,8 @@ class EDP(DiffusionQL):
     :param ema_decay: "td3bc" only: decay of the EMA actor that samples the critic's target actions
     :param step_start_ema: "td3bc" only: updates before the EMA starts; until then it keeps its initial weights
     :param update_ema_every: "td3bc" only: the EMA actor is updated every this many updates
-    :param max_grad_norm: clip the gradient norm of the actor (and of the TD3 critic) to this value (None: no clipping)
+    :param max_grad_norm: clip the gradient norm of every network to this value on its own: the actor, each twin Q
+        and, for "iql", V (None: no clipping)
     :param n_action_samples: N, the candidate actions sampled per observation by ``predict``
     :param selection_temperature: inverse temperature of the softmax over Q that picks among the candidates
     :param standardize_selection: softmax over Q standardised over the N candidates of each observation,
@@ -246,16 +252,29 @@ class EDP(DiffusionQL):
 
     def _train_step(self, batch: TrainingBatch) -> dict[str, float]:
         """
-        "td3bc": Diffusion-QL's step (critic, then the actor on the updated critic). "iql": V, Q and the target
-        critic, then the actor. EDP's code updates the actor before Q in both (dql.py:336-359 and :601-634); the
-        weights read the target critic and the new V either way, so "iql" differs only by that Polyak step (tau)
-        of the target critic, and "td3bc" by the actor seeing the critic of this step rather than of the last.
+        EDP's order. "td3bc": the actor on the critic of the last update, then the critic, the EMA actor and the
+        target critic (dql.py:336-371: both gradients are taken before either network moves; the critic's target
+        uses the EMA actor, which the actor's step does not change). "iql": V, the actor weighted with the new V and
+        the target critic of the last update, then Q and the target critic (dql.py:601-646).
         """
         if self.policy_improvement == "td3bc":
-            return super()._train_step(batch)
-        losses = train_iql_critic(self.policy, batch, self.expectile, self.tau)
+            losses = self._train_actor(batch)
+            losses["critic_loss"] = self._train_critic(batch)
+            self._update_actor_target()
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+            return losses
+        losses = {"value_loss": train_iql_value(self.policy, batch, self.expectile, self.max_grad_norm)}
         losses.update(self._train_awr_actor(batch))
+        losses["critic_loss"] = train_iql_q(self.policy, batch, self.tau, self.max_grad_norm)
         return losses
+
+    def _train_critic(self, batch: TrainingBatch) -> float:
+        """Diffusion-QL's TD3 critic step, each twin's gradient clipped on its own as EDP's qf1 and qf2 are."""
+        with th.no_grad():
+            target = self._critic_target(batch)
+        loss = critic_loss(self.critic(batch.features, batch.actions), target)
+        critic_gradient_step(self.critic, loss, self.max_grad_norm)
+        return loss.item()
 
     def _improvement_actions(self, features: th.Tensor, prediction: NoisedPrediction) -> th.Tensor:
         """a^_0 from the denoising loss's own prediction: no extra denoiser call, gradients through eps_theta."""

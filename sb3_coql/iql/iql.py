@@ -7,7 +7,7 @@ import torch as th
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
-from sb3_coql.common.iql_critic import train_iql_critic
+from sb3_coql.common.iql_critic import train_iql_q, train_iql_value
 from sb3_coql.common.losses import advantage_weights
 from sb3_coql.common.offline_algorithm import OfflineAlgorithm
 from sb3_coql.common.type_aliases import TrainingBatch
@@ -41,8 +41,8 @@ class IQL(OfflineAlgorithm):
     learning rate over the run (learner.py:85-88), batch 256 (train_offline.py:25), tau 0.005, [256, 256] ReLU
     networks, no dropout; Kitchen and Adroit take configs/kitchen_config.py: beta 0.5 and actor dropout 0.1, in the
     zoo configs) and raw observations (train_offline.py:55-76 feeds ``d4rl.qlearning_dataset`` as it is, only the
-    rewards are rescaled). IQL's code updates the actor before Q (learner.py:32-39); here it follows the critic
-    update, so its weights read the target critic one Polyak step (tau) later, and the new V in both.
+    rewards are rescaled). Each update runs in the order of IQL's code (learner.py:32-39): V, then the actor with the
+    new V and the target critic before this update's Polyak step, then Q and the target critic.
 
     :param policy: The policy model to use (MlpPolicy)
     :param env: The environment for spaces and evaluation (if registered in Gym, can be str);
@@ -148,8 +148,11 @@ class IQL(OfflineAlgorithm):
             self._setup_model()
 
     def _train_step(self, batch: TrainingBatch) -> dict[str, float]:
-        """IQL's V and Q (Eq. 6-7), then Eq. 8 on the dataset's actions, weighted with the updated critic and V."""
-        losses = train_iql_critic(self.policy, batch, self.expectile, self.tau)
+        """
+        V (Eq. 6), Eq. 8 on the dataset's actions weighted with the new V and the target critic, then Q (Eq. 7) and
+        the target critic: IQL's order (learner.py:32-39), so the weights read the target critic of the last update.
+        """
+        value_loss = train_iql_value(self.policy, batch, self.expectile)
         with th.no_grad():
             weights = advantage_weights(
                 self.policy.q_value(batch.features, batch.actions),
@@ -159,4 +162,10 @@ class IQL(OfflineAlgorithm):
             )
         loss = awr_loss(self.actor.log_prob(batch.features, batch.actions), weights)  # Eq. 8
         gradient_step(self.actor.optimizer, loss)
-        return {**losses, "actor_loss": loss.item(), "mean_advantage_weight": weights.mean().item()}
+        critic_loss = train_iql_q(self.policy, batch, self.tau)
+        return {
+            "value_loss": value_loss,
+            "critic_loss": critic_loss,
+            "actor_loss": loss.item(),
+            "mean_advantage_weight": weights.mean().item(),
+        }

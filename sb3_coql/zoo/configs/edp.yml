@@ -1,7 +1,8 @@
 # EDP (Kang et al. 2023). Class defaults: EDP's code (github.com/sail-sg/edp: TD3+BC variant, eta (its `alpha`) 2,
 # one lr 3e-4 for every network, T 1000 with DDIM sampling in 15 steps, raw observations). The paper's CoQL comparison
 # uses EDP's best variant per domain: TD3+BC on locomotion, IQL on pen and kitchen. EDP's trainer takes only the
-# gradient-norm clip per dataset from Diffusion-QL's table (diffusion/trainer.py:222, diffusion/hps.py), as here.
+# gradient-norm clip per dataset from Diffusion-QL's table (diffusion/trainer.py:222, diffusion/hps.py), as here; it
+# clips every network on its own, the policy, each twin Q and V (diffusion/dql.py:125-134, :136-172), as EDP does.
 # EDP's trainer runs 2000 epochs of 1000 steps on every dataset (trainer.py:81-82); pen and kitchen keep
 # Diffusion-QL's 1M steps, so that the two diffusion baselines compare at equal budgets everywhere.
 
