@@ -34,13 +34,21 @@ class IDQL(OfflineAlgorithm):
     Defaults: IDQL's D4RL settings (launcher/examples/train_ddpm_iql_offline.py:15-82 and
     jaxrl5/agents/ddpm_iql_simple/ddpm_iql_learner.py): expectile 0.7 on locomotion, 0.9 on AntMaze; T = 5, VP
     schedule; N = 64 candidates; lr 3e-4 for every network with a cosine decay of the actor's over 3M steps
-    (its ``decay_steps`` and ``max_steps``); tau 0.005; [256, 256] critics; raw observations (jaxrl5's
-    ``D4RLDataset`` is ``d4rl.qlearning_dataset`` as it is). Kept as options, set by the zoo configs for D4RL
-    rather than by default: IDQL's LN-ResNet denoiser (``policy_kwargs=dict(net_arch=IDQL_LN_RESNET)``,
-    ``sb3_coql.common.torch_layers``; the default actor is Diffusion-QL's Mish MLP [256, 256, 256], which the
-    navigation comparisons share with CoQL), the EMA actor that samples (``actor_ema_tau=0.001``: it starts from
+    (its ``decay_steps`` and ``max_steps``); the actor's AdamW with weight decay 1e-4, the critics' Adam
+    (ddpm_iql_learner.py:117-119, :130, :145; ``policy_kwargs=dict(actor_weight_decay=...)``); tau 0.005;
+    [256, 256] critics; raw observations (jaxrl5's ``D4RLDataset`` is ``d4rl.qlearning_dataset`` as it is). Kept
+    as options, set by the zoo configs for D4RL rather than by default: IDQL's LN-ResNet denoiser
+    (``policy_kwargs=dict(net_arch=IDQL_LN_RESNET)``, ``sb3_coql.common.torch_layers``; the default actor is
+    Diffusion-QL's Mish MLP [256, 256, 256], which the navigation comparisons share with CoQL), the LayerNorm at
+    the input of V (``policy_kwargs=dict(value_layer_norm=True)``, ddpm_iql_learner.py:71 and :140-143; it needs
+    observations of 3 or more dimensions), the EMA actor that samples (``actor_ema_tau=0.001``: it starts from
     the initial weights, which still weigh 0.999^n after n updates, 37% after 1000, so runs of a few thousand
     steps are better off without it) and IDQL's batch of 512 (256 here, the package's and SB3's default).
+
+    Not copied: IDQL's script trains on a random 95% of the transitions and keeps the other 5% to log validation
+    losses, an update whose result it discards (examples/states/train_diffusion_offline.py:65 and :72-76,
+    jaxrl5/data/dataset.py:131-143). The split only serves that logging and chooses nothing (no checkpoint, no
+    hyperparameter), so this trains on every transition, 5% more data than IDQL's runs saw.
 
     :param policy: The policy model to use (MlpPolicy)
     :param env: The environment for spaces and evaluation (if registered in Gym, can be str);
@@ -193,7 +201,8 @@ class IDQL(OfflineAlgorithm):
     def _train_step(self, batch: TrainingBatch) -> dict[str, float]:
         """
         IQL's V and Q (Eq. 6-7), and the behaviour model: the critic does not enter the policy's loss (Eq. 4), so
-        the order of the two (IDQL's code updates the actor first) changes nothing. Then the EMA actor, if any.
+        the order of the two (IDQL's code updates the actor first, ddpm_iql_learner.py:306-310) changes nothing.
+        Then the EMA actor, if any.
         """
         losses = train_iql_critic(self.policy, batch, self.expectile, self.tau)
         prediction = self.policy.noised_prediction(batch.features, batch.actions, self.train_generator)

@@ -7,11 +7,17 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 
+from sb3_coql.common.critics import ValueNetwork
 from sb3_coql.common.losses import expectile_weight
 from sb3_coql.common.policies import DiffusionPolicy
 from sb3_coql.common.selection import select_by_energy
 
 SelectionName = Literal["softmax", "expectile", "argmax"]
+# IDQL's actor is optax.adamw(learning_rate=actor_lr), whose default weight decay is 1e-4; its Q and V are
+# optax.adam (jaxrl5/agents/ddpm_iql_simple/ddpm_iql_learner.py:117-119, :130 and :145).
+IDQL_ACTOR_WEIGHT_DECAY = 1e-4
+# The optimizers whose decoupled weight decay AdamW adds: the actor's becomes an AdamW with the same arguments.
+ADAM_CLASSES = (th.optim.Adam, th.optim.AdamW)
 
 
 class IDQLPolicy(DiffusionPolicy):
@@ -30,9 +36,19 @@ class IDQLPolicy(DiffusionPolicy):
     noise-prediction network that IDQL samples with (``target_score_model``, ddpm_iql_simple/ddpm_iql_learner.py:
     121-124 and :282-283); it is saved with the policy, has no optimizer and always runs in evaluation mode.
 
+    The actor's optimizer is IDQL's AdamW with weight decay ``actor_weight_decay`` (its ``optax.adamw``, whose
+    default is 1e-4, ddpm_iql_learner.py:117-119; decoupled, and scaled by the decayed learning rate as optax's);
+    the critics keep ``optimizer_class``, Adam, as IDQL's. With ``value_layer_norm`` V normalises its input with a
+    LayerNorm, as IDQL's (``value_layer_norm=True``, ddpm_iql_learner.py:71 and :140-143, jaxrl5/networks/mlp.py:
+    34-35), which the zoo's D4RL entries set; off by default, as a LayerNorm over a navigation task's 2-D
+    position would keep only the order of its coordinates.
+
     :param selection: how a candidate is chosen: "expectile", "softmax" or "argmax"
     :param expectile: tau of the expectile weights (the critic's expectile)
     :param use_actor_target: build the EMA actor and sample the candidates with it
+    :param actor_weight_decay: decoupled weight decay of the actor, whose Adam becomes an AdamW with the other
+        ``optimizer_kwargs`` (IDQL: 1e-4); 0: the actor takes ``optimizer_class`` as the critics do
+    :param value_layer_norm: a LayerNorm of V's input features (IDQL's V; needs observations of 3 or more dimensions)
     :param kwargs: the arguments of :class:`~sb3_coql.common.policies.DiffusionPolicy`
     """
 
@@ -44,17 +60,50 @@ class IDQLPolicy(DiffusionPolicy):
         selection: SelectionName = "expectile",
         expectile: float = 0.7,
         use_actor_target: bool = False,
+        actor_weight_decay: float = IDQL_ACTOR_WEIGHT_DECAY,
+        value_layer_norm: bool = False,
         **kwargs: Any,
     ):
         if selection not in get_args(SelectionName):
             raise ValueError(f"Unknown selection {selection!r}: choose one of {list(get_args(SelectionName))}")
+        if actor_weight_decay < 0:
+            raise ValueError(f"actor_weight_decay must be >= 0, got {actor_weight_decay}. Fix: 1e-4 (IDQL) or 0.")
+        optimizer_class = kwargs.get("optimizer_class", th.optim.Adam)
+        if actor_weight_decay > 0 and optimizer_class not in ADAM_CLASSES:
+            raise ValueError(
+                f"actor_weight_decay={actor_weight_decay} makes the actor's Adam an AdamW, but optimizer_class is "
+                f"{optimizer_class.__name__}. Fix: actor_weight_decay=0, with weight_decay in optimizer_kwargs if "
+                f"{optimizer_class.__name__} takes it."
+            )
         self.selection = selection
         self.expectile = expectile
+        self.actor_weight_decay = actor_weight_decay
+        self.value_layer_norm = value_layer_norm
         super().__init__(observation_space, action_space, lr_schedule, use_actor_target=use_actor_target, **kwargs)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        if self.actor_weight_decay > 0:
+            kwargs = {**self.optimizer_kwargs, "weight_decay": self.actor_weight_decay}
+            # The multi-tensor update unless optimizer_kwargs chooses, as OfflinePolicy.make_optimizer.
+            if not {"foreach", "fused"} & set(kwargs):
+                kwargs["foreach"] = True
+            self.actor.optimizer = th.optim.AdamW(self.actor.parameters(), lr=lr_schedule(1), **kwargs)
+        if self.value_layer_norm and self.use_value_function:
+            # OfflinePolicy builds V without a LayerNorm; this one replaces it before any training.
+            self.value_net = ValueNetwork(
+                self.features_dim, self.critic_net_arch, self.critic_activation_fn, layer_norm=True
+            )
+            self.value_net.optimizer = self.make_optimizer(self.value_net, lr_schedule)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(selection=self.selection, expectile=self.expectile)
+        data.update(
+            selection=self.selection,
+            expectile=self.expectile,
+            actor_weight_decay=self.actor_weight_decay,
+            value_layer_norm=self.value_layer_norm,
+        )
         return data
 
     def sample_actions(self, features: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
