@@ -3,15 +3,17 @@ own SAC trained from scratch for the same number of env steps and against the of
 
 For every method and seed: CoQL and IQL train offline on the dataset for ``offline_steps`` gradient steps, then
 fine-tune for ``online_steps`` env steps (one gradient step per env step, batches half offline, half online: the
-library's RLPD default ``offline_data_ratio=0.5``, or ``--offline-data-ratio``; ``learning_starts=0`` so the offline
-policy acts from the first step); SAC (SB3's defaults) learns from scratch for the same ``online_steps``. Every
-``eval_freq`` env steps, and once before the first env step (for CoQL and IQL: the offline starting point), SB3's
-``EvalCallback`` rolls the policy out for ``n_eval_episodes`` episodes with ``deterministic=False`` (the paper's
-stochastic energy-based selection for CoQL, IQL's and SAC's Gaussian sample). Return and success rate against env
-steps are aggregated as the mean over seeds with a 95% stratified-bootstrap interval (``rliable``; a plain numpy
-percentile bootstrap when it is not installed). The critic's values on offline and online transitions (and the
-discounted returns the online episodes actually earned) are recorded at every evaluation, to tell why fine-tuning
-helps or does not.
+library's RLPD default ``offline_data_ratio=0.5``, or ``--offline-data-ratio``, which also takes a schedule that follows
+the online buffer's growth; ``learning_starts=0`` so the offline policy acts and updates from the first step, or
+``--learning-starts`` env steps collected before the first update by the offline policy or, with
+``--warmup-actions=random``, by SB3's uniformly random actions); SAC (SB3's defaults) learns from scratch for the same
+``online_steps``. Every ``eval_freq`` env steps, and once before the first env step (for CoQL and IQL: the offline
+starting point), SB3's ``EvalCallback`` rolls the policy out for ``n_eval_episodes`` episodes with
+``deterministic=False`` (the paper's stochastic energy-based selection for CoQL, IQL's and SAC's Gaussian sample).
+Return and success rate against env steps are aggregated as the mean over seeds with a 95% stratified-bootstrap interval
+(``rliable``; a plain numpy percentile bootstrap when it is not installed). The critic's values on offline and online
+transitions (and the discounted returns the online episodes actually earned) are recorded at every evaluation, to tell
+why fine-tuning helps or does not.
 
 Writes ``benchmarks/results/finetune.{json,md}`` and ``docs/finetune.png`` (other datasets: ``finetune_<name>``).
 Every (method, seed) run writes its own JSON into ``--runs-dir`` when it finishes (atomically, so a killed run
@@ -72,6 +74,15 @@ BOOTSTRAP_REPS = 5000
 # Transitions (offline and online) the critic is probed on at every evaluation.
 N_PROBE = 1000
 MISSING = "\u2013"
+# The fine-tuning settings every run records in its "hyperparameters", with the value of runs that predate a setting.
+FINETUNE_DEFAULTS: dict[str, Any] = {
+    "learning_starts": 0,
+    "warmup_actions": "policy",
+    "offline_data_ratio": 0.5,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "buffer_size": None,  # None: the algorithm's default (1M)
+}
 
 
 def slug(text: str) -> str:
@@ -196,6 +207,31 @@ def critic_probe(offline_observations: np.ndarray, offline_actions: np.ndarray):
     return probe
 
 
+def parse_ratio(text: str) -> float | str | None:
+    """
+    ``--offline-data-ratio``: 'none', a share, or 'linear:START:END:END_FRACTION' (SB3's ``LinearSchedule`` of the
+    online buffer's free capacity), kept as that text so that the budget and the run records stay JSON.
+    """
+    if text.lower() == "none":
+        return None
+    if text.startswith("linear:"):
+        parts = text.split(":")[1:]
+        if len(parts) != 3:
+            raise argparse.ArgumentTypeError(f"expected linear:START:END:END_FRACTION, got {text!r}")
+        return "linear:" + ":".join(str(float(part)) for part in parts)
+    return float(text)
+
+
+def ratio_value(ratio: float | str | None) -> Any:
+    """The ``offline_data_ratio`` argument a ``parse_ratio`` value stands for."""
+    if not isinstance(ratio, str):
+        return ratio
+    from stable_baselines3.common.utils import LinearSchedule
+
+    start, end, end_fraction = (float(part) for part in ratio.split(":")[1:])
+    return LinearSchedule(start, end, end_fraction)
+
+
 def offline_hyperparameters(method: str, env_id: str, dataset: str, offline_steps: int | None) -> tuple[int, dict]:
     from sb3_coql.common.hyperparameters import load_hyperparameters
 
@@ -237,16 +273,21 @@ def train_one(job: dict) -> dict:
         algorithm = ALGORITHMS[method]
         steps, hyperparameters = offline_hyperparameters(method, env_id, job["dataset"], job["offline_steps"])
         record["offline_steps"] = steps
-        ratio = job["offline_data_ratio"]
-        updates = {"train_freq": job.get("train_freq", 1), "gradient_steps": job.get("gradient_steps", 1)}
-        record["hyperparameters"] = {**hyperparameters, "learning_starts": 0, "offline_data_ratio": ratio, **updates}
-        if isinstance(updates["train_freq"], list):  # SB3 reads only a tuple as (n, "episode")
-            updates["train_freq"] = tuple(updates["train_freq"])
+        settings = {key: job.get(key, default) for key, default in FINETUNE_DEFAULTS.items()}
+        record["hyperparameters"] = {**hyperparameters, **settings}
+        warmup_actions = settings.pop("warmup_actions")
+        settings["offline_data_ratio"] = ratio_value(settings["offline_data_ratio"])
+        if isinstance(settings["train_freq"], list):  # SB3 reads only a tuple as (n, "episode")
+            settings["train_freq"] = tuple(settings["train_freq"])
+        if settings["buffer_size"] is None:
+            del settings["buffer_size"]
         start = time.perf_counter()
         model = algorithm(
             "MlpPolicy", gym.make(env_id), dataset=job["dataset"], seed=seed, device=job["device"],
-            learning_starts=0, offline_data_ratio=ratio, **updates, **hyperparameters,
+            **settings, **hyperparameters,
         )
+        # An attribute of the base read when learn(online=True) starts (not every algorithm's constructor takes it).
+        model.warmup_actions = warmup_actions
         model.learn(steps)
         record["offline_seconds"] = round(time.perf_counter() - start, 1)
         data = load_offline_data(job["dataset"], model.observation_space, model.action_space)
@@ -346,9 +387,28 @@ def updates_text(budget: dict) -> str:
     return f"`train_freq={train_freq!r}`, `gradient_steps={gradient_steps}` (-1: as many as env steps collected)"
 
 
-def ratio_text(ratio: float | None) -> str:
+def warmup_text(budget: dict) -> str:
+    learning_starts = budget.get("learning_starts", 0)
+    if learning_starts == 0:
+        return (
+            "`learning_starts=0` (the offline policy acts from the first step, exploring with its stochastic "
+            "selection)"
+        )
+    if budget.get("warmup_actions", "policy") == "policy":
+        actor = "the offline policy itself (`warmup_actions='policy'`, exploring with its stochastic selection)"
+    else:
+        actor = "SB3's uniformly random actions (`warmup_actions='random'`, as SAC)"
+    return f"`learning_starts={learning_starts}` env steps collected by {actor} before the first update"
+
+
+def ratio_text(ratio: float | str | None, buffer_size: int | None = None) -> str:
     if ratio is None:
         return "online transitions appended to the offline data (`offline_data_ratio=None`, IQL's fine-tuning)"
+    if isinstance(ratio, str):
+        return (
+            f"an offline share of every batch that follows the online buffer's growth (`offline_data_ratio="
+            f"{ratio_value(ratio)!r}` of its free capacity, `buffer_size={buffer_size or 1_000_000}`)"
+        )
     return f"a share {ratio} of every batch from the offline data (`offline_data_ratio={ratio}`; 0.5 is RLPD's)"
 
 
@@ -444,9 +504,8 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         f"Protocol ({report['budget_name']} budget): CoQL and IQL train offline on `{dataset}` for "
         f"{budget['offline_steps'] or 'the zoo config n_timesteps of'} gradient steps (zoo-config hyperparameters, "
         f"`sb3_coql/zoo/configs/<algo>.yml`; IQL's actor learning-rate decay spans the offline phase), then fine-tune "
-        f"with `learn({steps}, online=True)`: {steps} env steps, {updates_text(budget)}, `learning_starts=0` "
-        f"(the offline policy acts from the first step, exploring with its "
-        f"stochastic selection), {ratio_text(budget['offline_data_ratio'])}. IQL's cosine decay of the actor's "
+        f"with `learn({steps}, online=True)`: {steps} env steps, {updates_text(budget)}, {warmup_text(budget)}, "
+        f"{ratio_text(budget['offline_data_ratio'], budget.get('buffer_size'))}. IQL's cosine decay of the actor's "
         f"learning rate restarts with the online phase (it follows `num_timesteps`, which counts env steps from 0 "
         f"there). SAC is SB3's "
         f"`SAC('MlpPolicy')` with its defaults (`learning_starts=100`, [256, 256], auto entropy), trained from "
@@ -600,8 +659,20 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=None, help=f"env steps, quick: {QUICK['eval_freq']}")
     parser.add_argument("--n-eval-episodes", type=int, default=None, help=f"quick: {QUICK['n_eval_episodes']}")
     parser.add_argument(
-        "--offline-data-ratio", default="0.5",
-        help="share of each fine-tuning batch from the offline data; 'none': append online data (IQL's fine-tuning)",
+        "--offline-data-ratio", type=parse_ratio, default=0.5,
+        help="share of each fine-tuning batch from the offline data; 'none': append online data (IQL's fine-tuning); "
+        "'linear:START:END:END_FRACTION': SB3's LinearSchedule of the online buffer's free capacity, e.g. "
+        "linear:1:0.5:0.1 goes from all offline to 50/50 while the buffer fills its first tenth",
+    )
+    parser.add_argument(
+        "--learning-starts", type=int, default=0, help="fine-tuning: env steps collected before the first update"
+    )
+    parser.add_argument(
+        "--warmup-actions", choices=["policy", "random"], default="policy",
+        help="fine-tuning: what acts during --learning-starts (the offline policy, or SB3's uniform actions)",
+    )
+    parser.add_argument(
+        "--buffer-size", type=int, default=None, help="fine-tuning: online buffer capacity (default: 1M)"
     )
     parser.add_argument("--train-freq", default="1", help="fine-tuning: env steps per update, or e.g. '1,episode'")
     parser.add_argument("--gradient-steps", type=int, default=1, help="fine-tuning: per update (-1: as many as steps)")
@@ -619,12 +690,15 @@ def main() -> None:
         if getattr(args, key) is not None:
             budget[key] = getattr(args, key)
             budget_name = "custom" if key != "seeds" else budget_name
-    budget["offline_data_ratio"] = None if args.offline_data_ratio.lower() == "none" else float(args.offline_data_ratio)
+    budget["offline_data_ratio"] = args.offline_data_ratio
     # "1,episode" is SB3's (1, "episode"): update after every finished episode.
     frequency = args.train_freq.split(",")
     budget["train_freq"] = int(frequency[0]) if len(frequency) == 1 else [int(frequency[0]), frequency[1]]
     budget["gradient_steps"] = args.gradient_steps
-    if budget["offline_data_ratio"] != 0.5 or budget["train_freq"] != 1 or budget["gradient_steps"] != 1:
+    budget["learning_starts"] = args.learning_starts
+    budget["warmup_actions"] = args.warmup_actions
+    budget["buffer_size"] = args.buffer_size
+    if any(budget[key] != default for key, default in FINETUNE_DEFAULTS.items()):
         budget_name = "custom"
     default = args.env == NAVIGATION_ENV and args.dataset == NAVIGATION_DATASET
     suffix = "" if default else f"_{slug(args.dataset)}"
@@ -651,8 +725,7 @@ def main() -> None:
                     "method": method, "seed": seed, "env": args.env, "dataset": args.dataset,
                     "offline_steps": budget["offline_steps"], "online_steps": budget["online_steps"],
                     "eval_freq": budget["eval_freq"], "n_eval_episodes": budget["n_eval_episodes"],
-                    "offline_data_ratio": budget["offline_data_ratio"],
-                    "train_freq": budget["train_freq"], "gradient_steps": budget["gradient_steps"],
+                    **{key: budget[key] for key in FINETUNE_DEFAULTS},
                     "device": args.device, "threads": args.threads, "path": str(path),
                 }
             )
@@ -672,10 +745,11 @@ def same_budget(run: dict, budget: dict) -> bool:
     same_online = all(run[key] == budget[key] for key in ("online_steps", "eval_freq", "n_eval_episodes"))
     if run["method"] == "sac":
         return same_online
-    same_ratio = run["hyperparameters"].get("offline_data_ratio") == budget["offline_data_ratio"]
-    for key in ("train_freq", "gradient_steps"):
-        same_ratio &= json.dumps(run["hyperparameters"].get(key, 1)) == json.dumps(budget[key])
-    return same_online and same_ratio and budget["offline_steps"] in (None, run["offline_steps"])
+    same_settings = all(
+        json.dumps(run["hyperparameters"].get(key, default)) == json.dumps(budget[key])
+        for key, default in FINETUNE_DEFAULTS.items()
+    )
+    return same_online and same_settings and budget["offline_steps"] in (None, run["offline_steps"])
 
 
 def write_all(
