@@ -119,7 +119,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
         uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
         the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
-        a behaviour it never shows (the offline data already holds the behaviour policy's)
+        a behaviour it never shows
     :param train_freq: online fine-tuning only: update every ``train_freq`` env steps, or ``(n, "episode")``
     :param gradient_steps: online fine-tuning only: gradient steps after each rollout (-1: as many as env steps)
     :param offline_data_ratio: share of every batch drawn from the offline dataset once online data exists:
@@ -130,7 +130,8 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         ``1 - n_online / buffer_size``. ``LinearSchedule(1.0, 0.5, 0.1)`` starts all offline and reaches 50/50 once
         the buffer holds ``0.1 * buffer_size`` transitions, so the first updates do not draw half of every batch
         from a handful of online transitions. It counts transitions held, not a ``learn`` call's progress, so split
-        and resumed runs mix as one run does
+        and resumed runs mix as one run does. SB3's schedule classes are saved as numbers; any other function only
+        pickled (``save`` warns)
     :param normalize_observations: normalise observations with the dataset's mean and std (saved with the model)
     :param reward_scale: every reward is replaced by ``reward_scale * r + reward_bias`` for training
     :param reward_bias: see ``reward_scale`` (IQL uses -1 on AntMaze)
@@ -150,8 +151,6 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     # The online transitions of ``learn(online=True)`` (None until then), in SB3's own buffer.
     replay_buffer: ReplayBuffer | None
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {}
-    # Models saved before the option existed load with the default.
-    warmup_actions: WarmupActions = "policy"
     # Whether online data can improve the algorithm (DiffusionBC reads no rewards, so it cannot).
     supports_online_finetuning: ClassVar[bool] = True
     # H and k of action chunking (Section 4.3): the algorithms with chunked diffusion policies (CoQL, IDQL,
