@@ -170,16 +170,6 @@ def test_vec_env_fine_tuning_fills_one_buffer_column_per_env(tmp_path):
     assert len(model.ep_info_buffer) == 6, "Monitor's episodes are counted as SB3 counts them"
 
 
-def warm_up_by(actions: str):
-    """The model, set to collect its warm-up with ``actions`` (an attribute read when ``learn(online=True)`` starts)."""
-
-    def setting(model):
-        model.warmup_actions = actions
-        return model
-
-    return setting
-
-
 def stored_actions(model, n: int) -> np.ndarray:
     """The first ``n`` actions of the (single-env) replay buffer, in the env's action space."""
     return model.policy.unscale_action(model.replay_buffer.actions[:n, 0])
@@ -226,7 +216,7 @@ def test_the_offline_policy_collects_the_warm_up_without_updating(algorithm):
 
 
 def test_a_random_warm_up_takes_sb3s_uniform_actions():
-    model = warm_up_by("random")(make(IQL_CASE, ReachEnv(), offline_dataset(), learning_starts=3 * HORIZON))
+    model = make(IQL_CASE, ReachEnv(), offline_dataset(), learning_starts=3 * HORIZON, warmup_actions="random")
     model.learn(10)
     model.learn(4 * HORIZON, online=True)
     warm_up = stored_actions(model, 3 * HORIZON)
@@ -235,19 +225,34 @@ def test_a_random_warm_up_takes_sb3s_uniform_actions():
 
 
 def test_an_unknown_warm_up_is_refused_with_the_choices():
-    model = warm_up_by("expert")(make(IQL_CASE, ReachEnv(), offline_dataset()))
-    with pytest.raises(ValueError, match=r"warmup_actions must be one of \('policy', 'random'\), got 'expert'"):
+    refused = r"warmup_actions must be one of \('policy', 'random'\), got 'expert'"
+    with pytest.raises(ValueError, match=refused):
+        make(IQL_CASE, ReachEnv(), offline_dataset(), warmup_actions="expert")
+    model = make(IQL_CASE, ReachEnv(), offline_dataset())
+    model.warmup_actions = "expert"  # an attribute, read again when learn(online=True) starts
+    with pytest.raises(ValueError, match=refused):
         model.learn(5, online=True)
+    assert model.replay_buffer is None
+
+
+def test_the_warm_up_setting_is_saved_and_loaded_without_unpickling(tmp_path):
+    model = make(COQL_CASE, ReachEnv(), offline_dataset(), learning_starts=3 * HORIZON, warmup_actions="random")
+    model.save(tmp_path / "model")
+    loaded = CoQL.load(tmp_path / "model", env=ReachEnv())  # the default load reads only safe_data.json
+    assert loaded.warmup_actions == "random"
+    assert loaded.learning_starts == 3 * HORIZON
 
 
 RESUMED_SETTINGS = {
-    "defaults": ({}, lambda model: model),
+    "defaults": {},
     # The save falls inside the warm-up, and the ratio still ramps: both must continue where they stopped.
-    "policy-warm-up-and-schedule": (
-        {"learning_starts": 3 * HORIZON, "offline_data_ratio": LinearSchedule(1.0, 0.5, 1.0), "buffer_size": 50},
-        warm_up_by("policy"),
-    ),
-    "random-warm-up": ({"learning_starts": 3 * HORIZON}, warm_up_by("random")),
+    "policy-warm-up-and-schedule": {
+        "learning_starts": 3 * HORIZON,
+        "warmup_actions": "policy",
+        "offline_data_ratio": LinearSchedule(1.0, 0.5, 1.0),
+        "buffer_size": 50,
+    },
+    "random-warm-up": {"learning_starts": 3 * HORIZON, "warmup_actions": "random"},
 }
 
 
@@ -255,12 +260,11 @@ RESUMED_SETTINGS = {
 def test_a_resumed_fine_tuning_run_equals_an_uninterrupted_one(settings, tmp_path):
     """save + save_replay_buffer + load + load_replay_buffer in the middle repeats the uninterrupted run exactly."""
     data = offline_dataset()
-    constructor_settings, warm_up = settings
-    uninterrupted = warm_up(make(COQL_CASE, ReachEnv(), data, **constructor_settings))
+    uninterrupted = make(COQL_CASE, ReachEnv(), data, **settings)
     uninterrupted.learn(10)
     uninterrupted.learn(4 * HORIZON, online=True)
 
-    first_half = warm_up(make(COQL_CASE, ReachEnv(), data, **constructor_settings))
+    first_half = make(COQL_CASE, ReachEnv(), data, **settings)
     first_half.learn(10)
     first_half.learn(2 * HORIZON, online=True)  # stops at an episode boundary: the env's state is its reset state
     first_half.save(tmp_path / "model")
@@ -306,9 +310,16 @@ def test_diffusion_bc_and_chunked_models_are_refused_with_the_reason(warmup_acti
     with pytest.raises(ValueError, match="reads no rewards"):
         behaviour_cloning = DiffusionBC("MlpPolicy", ReachEnv(), offline_dataset(), policy_kwargs=SMALL_NETWORKS)
         behaviour_cloning.learn(5, online=True)
-    chunked = CoQL("MlpPolicy", ReachEnv(), dataset=offline_dataset(), policy_kwargs=SMALL_NETWORKS, chunk_size=2)
-    chunked.learning_starts = 10  # a warm-up would not act before the refusal either
-    warm_up_by(warmup_actions)(chunked)
+    # learning_starts: a warm-up would not act before the refusal either.
+    chunked = CoQL(
+        "MlpPolicy",
+        ReachEnv(),
+        dataset=offline_dataset(),
+        policy_kwargs=SMALL_NETWORKS,
+        chunk_size=2,
+        learning_starts=10,
+        warmup_actions=warmup_actions,
+    )
     with pytest.raises(ValueError, match="chunk_size=2 cannot be fine-tuned online"):
         chunked.learn(5, online=True)
     assert chunked.replay_buffer is None

@@ -13,6 +13,7 @@ from sb3_coql.common.critics import critic_gradient_step
 from sb3_coql.common.diffusion import BetaScheduleName, DiffusionSchedule
 from sb3_coql.common.iql_critic import train_iql_q, train_iql_value
 from sb3_coql.common.losses import advantage_weights, critic_loss, mean_denoising_loss
+from sb3_coql.common.offline_algorithm import OfflineDataRatio, WarmupActions
 from sb3_coql.common.type_aliases import NoisedPrediction, TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.datasets.offline_data import DatasetSource
@@ -100,11 +101,20 @@ class EDP(DiffusionQL):
     :param tau: the soft update coefficient of the target critic ("Polyak update", between 0 and 1)
     :param gamma: the discount factor
     :param buffer_size: online fine-tuning (``learn(online=True)``) only: size of the online replay buffer
-    :param learning_starts: online only: env steps with random actions before the policy acts and training starts
+    :param learning_starts: online only: env steps collected before the first gradient step (SAC's meaning); what
+        acts during them is ``warmup_actions``
     :param train_freq: online only: update every ``train_freq`` env steps, or ``(n, "episode")``
     :param gradient_steps: online only: gradient steps after each rollout (-1: as many as env steps)
     :param offline_data_ratio: share of each batch drawn from the offline dataset once online data exists
-        (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning)
+        (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning), or a
+        schedule of it (e.g. SB3's ``LinearSchedule``) called with the online buffer's free capacity
+        ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
+    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps.
+        ``"policy"`` (the default): the offline policy explores as ``predict(obs, deterministic=False)`` does (the
+        stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
+        uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
+        the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
+        a behaviour it never shows
     :param policy_improvement: "td3bc" (Q maximisation on a^_0, TD3 critic) or "iql" (advantage-weighted
         denoising, IQL critic)
     :param eta: "td3bc" only: weight of the normalised Q term against the denoising loss (EDP's ``alpha``)
@@ -161,7 +171,8 @@ class EDP(DiffusionQL):
         learning_starts: int = 0,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
-        offline_data_ratio: float | None = 0.5,
+        offline_data_ratio: OfflineDataRatio = 0.5,
+        warmup_actions: WarmupActions = "policy",
         policy_improvement: PolicyImprovement = "td3bc",
         eta: float = 2.0,
         expectile: float = 0.7,
@@ -208,6 +219,7 @@ class EDP(DiffusionQL):
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
+            warmup_actions=warmup_actions,
             eta=eta,
             max_q_backup=max_q_backup,
             n_diffusion_steps=n_diffusion_steps,

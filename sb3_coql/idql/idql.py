@@ -11,7 +11,7 @@ from stable_baselines3.common.utils import polyak_update
 from sb3_coql.common.diffusion import BetaScheduleName
 from sb3_coql.common.iql_critic import train_iql_critic
 from sb3_coql.common.losses import denoising_loss
-from sb3_coql.common.offline_algorithm import OfflineAlgorithm
+from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, WarmupActions
 from sb3_coql.common.type_aliases import TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.datasets.offline_data import DatasetSource
@@ -61,11 +61,20 @@ class IDQL(OfflineAlgorithm):
     :param tau: the soft update coefficient of the target critic ("Polyak update", between 0 and 1)
     :param gamma: the discount factor
     :param buffer_size: online fine-tuning (``learn(online=True)``) only: size of the online replay buffer
-    :param learning_starts: online only: env steps with random actions before the policy acts and training starts
+    :param learning_starts: online only: env steps collected before the first gradient step (SAC's meaning); what
+        acts during them is ``warmup_actions``
     :param train_freq: online only: update every ``train_freq`` env steps, or ``(n, "episode")``
     :param gradient_steps: online only: gradient steps after each rollout (-1: as many as env steps)
     :param offline_data_ratio: share of each batch drawn from the offline dataset once online data exists
-        (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning)
+        (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning), or a
+        schedule of it (e.g. SB3's ``LinearSchedule``) called with the online buffer's free capacity
+        ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
+    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps.
+        ``"policy"`` (the default): the offline policy explores as ``predict(obs, deterministic=False)`` does (the
+        stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
+        uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
+        the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
+        a behaviour it never shows
     :param expectile: the expectile tau of V's asymmetric loss (Eq. 5-6), also the tau of the selection weights
     :param actor_ema_tau: rate of an exponential moving average of the actor, updated after every actor step, that
         ``predict`` samples the candidates with (IDQL: ``actor_tau`` 0.001 from the first update,
@@ -121,7 +130,8 @@ class IDQL(OfflineAlgorithm):
         learning_starts: int = 0,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
-        offline_data_ratio: float | None = 0.5,
+        offline_data_ratio: OfflineDataRatio = 0.5,
+        warmup_actions: WarmupActions = "policy",
         expectile: float = 0.7,
         actor_ema_tau: float | None = None,
         n_diffusion_steps: int = 5,
@@ -158,6 +168,7 @@ class IDQL(OfflineAlgorithm):
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
+            warmup_actions=warmup_actions,
             normalize_observations=normalize_observations,
             reward_scale=reward_scale,
             reward_bias=reward_bias,

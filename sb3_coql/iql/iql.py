@@ -9,7 +9,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from sb3_coql.common.iql_critic import train_iql_q, train_iql_value
 from sb3_coql.common.losses import advantage_weights
-from sb3_coql.common.offline_algorithm import OfflineAlgorithm
+from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, WarmupActions
 from sb3_coql.common.type_aliases import TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.datasets.offline_data import DatasetSource
@@ -55,11 +55,20 @@ class IQL(OfflineAlgorithm):
     :param tau: the soft update coefficient of the target critic ("Polyak update", between 0 and 1)
     :param gamma: the discount factor
     :param buffer_size: online fine-tuning (``learn(online=True)``) only: size of the online replay buffer
-    :param learning_starts: online only: env steps with random actions before the policy acts and training starts
+    :param learning_starts: online only: env steps collected before the first gradient step (SAC's meaning); what
+        acts during them is ``warmup_actions``
     :param train_freq: online only: update every ``train_freq`` env steps, or ``(n, "episode")``
     :param gradient_steps: online only: gradient steps after each rollout (-1: as many as env steps)
     :param offline_data_ratio: share of each batch drawn from the offline dataset once online data exists
-        (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning)
+        (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning), or a
+        schedule of it (e.g. SB3's ``LinearSchedule``) called with the online buffer's free capacity
+        ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
+    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps.
+        ``"policy"`` (the default): the offline policy explores as ``predict(obs, deterministic=False)`` does (the
+        stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
+        uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
+        the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
+        a behaviour it never shows
     :param expectile: the expectile tau of V's asymmetric loss (Eq. 5-6); 0.5 is SARSA, towards 1 is max-Q
         (IQL: 0.7 on locomotion, 0.9 on AntMaze)
     :param temperature: beta, the inverse temperature of the advantage weights (Eq. 8; IQL: 3 on
@@ -99,7 +108,8 @@ class IQL(OfflineAlgorithm):
         learning_starts: int = 0,
         train_freq: int | tuple[int, str] = 1,
         gradient_steps: int = 1,
-        offline_data_ratio: float | None = 0.5,
+        offline_data_ratio: OfflineDataRatio = 0.5,
+        warmup_actions: WarmupActions = "policy",
         expectile: float = 0.7,
         temperature: float = 3.0,
         max_weight: float = 100.0,
@@ -129,6 +139,7 @@ class IQL(OfflineAlgorithm):
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
+            warmup_actions=warmup_actions,
             normalize_observations=normalize_observations,
             reward_scale=reward_scale,
             reward_bias=reward_bias,
