@@ -46,6 +46,7 @@ import numpy as np
 
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when it is imported by path.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from curves import CurveCallback
 from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 NAVIGATION_ENV = "sb3_coql/Navigation-v0"
@@ -96,59 +97,32 @@ def run_name(method: str, dataset: str, seed: int) -> str:
 # ----------------------------------------------------------------------------------------------- one run
 
 
-def make_curve_callback(eval_env, n_eval_episodes: int, eval_freq: int, log_path: str, probe=None):
-    """An ``EvalCallback`` (``deterministic=False``) that also evaluates before the first env step, times its
-    evaluations, counts the training episodes' returns and successes, and probes the critic at every evaluation.
-    ``EvalCallback`` keeps its results only when it has a ``log_path`` (its ``evaluations.npz`` goes there)."""
-    from stable_baselines3.common.callbacks import EvalCallback
+class FineTuningCurve(CurveCallback):
+    """The benchmarks' ``CurveCallback`` from the offline starting point (an evaluation before the first env step),
+    also counting the training episodes' returns and successes and probing the critic at every evaluation."""
 
-    class CurveCallback(EvalCallback):
-        def __init__(self):
-            super().__init__(
-                eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path,
-                deterministic=False, verbose=0, warn=False,
-            )
-            self.eval_seconds = 0.0
-            self.train_episodes: list[dict[str, Any]] = []
-            self.probes: list[dict[str, Any]] = []
+    def __init__(self, eval_env, n_eval_episodes: int, eval_freq: int, log_path: str, probe=None):
+        super().__init__(eval_env, n_eval_episodes, eval_freq, log_path, evaluate_at_start=True)
+        self.probe = probe
+        self.train_episodes: list[dict[str, Any]] = []
+        self.probes: list[dict[str, Any]] = []
 
-        def _on_training_start(self) -> None:
-            # n_calls is 0 here, so EvalCallback's own rule (n_calls % eval_freq == 0) evaluates: the starting point.
-            self._on_step()
+    def _on_step(self) -> bool:
+        for done, info in zip(self.locals.get("dones", []), self.locals.get("infos", []), strict=False):
+            if done and "episode" in info:
+                self.train_episodes.append(
+                    {
+                        "env_step": int(self.num_timesteps),
+                        "return": float(info["episode"]["r"]),
+                        "length": int(info["episode"]["l"]),
+                        "success": bool(info.get("is_success", False)),
+                    }
+                )
+        return super()._on_step()
 
-        def _on_step(self) -> bool:
-            for done, info in zip(self.locals.get("dones", []), self.locals.get("infos", []), strict=False):
-                if done and "episode" in info:
-                    self.train_episodes.append(
-                        {
-                            "env_step": int(self.num_timesteps),
-                            "return": float(info["episode"]["r"]),
-                            "length": int(info["episode"]["l"]),
-                            "success": bool(info.get("is_success", False)),
-                        }
-                    )
-            n_evaluations = len(self.evaluations_timesteps)
-            start = time.perf_counter()
-            continue_training = super()._on_step()
-            if len(self.evaluations_timesteps) > n_evaluations:
-                self.eval_seconds += time.perf_counter() - start
-                if probe is not None:
-                    self.probes.append({"env_step": int(self.num_timesteps), **probe(self.model)})
-            return continue_training
-
-        def curve(self) -> dict[str, list]:
-            results = [np.asarray(episodes, dtype=float) for episodes in self.evaluations_results]
-            successes = [float(np.mean(flags)) if len(flags) else float("nan") for flags in self.evaluations_successes]
-            if len(successes) < len(results):  # an env that never reports is_success
-                successes = [float("nan")] * len(results)
-            return {
-                "env_steps": [int(step) for step in self.evaluations_timesteps],
-                "mean_return": [float(episodes.mean()) for episodes in results],
-                "returns": [episodes.tolist() for episodes in results],
-                "success_rate": successes,
-            }
-
-    return CurveCallback()
+    def _on_evaluation(self) -> None:
+        if self.probe is not None:
+            self.probes.append({"env_step": int(self.num_timesteps), **self.probe(self.model)})
 
 
 def discounted_returns_to_go(rewards: np.ndarray, dones: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -294,7 +268,7 @@ def train_one(job: dict) -> dict:
         rows = np.random.default_rng(0).choice(len(data.actions), min(N_PROBE, len(data.actions)), replace=False)
         probe = critic_probe(data.observations[rows], data.actions[rows])
     with tempfile.TemporaryDirectory(prefix="finetune_eval_") as log_path:
-        callback = make_curve_callback(eval_env, job["n_eval_episodes"], job["eval_freq"], log_path, probe)
+        callback = FineTuningCurve(eval_env, job["n_eval_episodes"], job["eval_freq"], log_path, probe)
         start = time.perf_counter()
         if method == "sac":
             model.learn(job["online_steps"], callback=callback)
@@ -304,7 +278,7 @@ def train_one(job: dict) -> dict:
     record.update(
         online_seconds=round(online_seconds - callback.eval_seconds, 1),
         eval_seconds=round(callback.eval_seconds, 1),
-        curve=callback.curve(),
+        curve=callback.curve("env_steps"),
         train_episodes=callback.train_episodes,
         critic_probes=callback.probes,
         finished=utc_now(),

@@ -70,6 +70,7 @@ from sb3_coql.files import atomic_write_text
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
 # file by path (tests/test_navigation_tables.py).
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from curves import CurveCallback
 from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 ENV_ID = "sb3_coql/Navigation-v0"
@@ -231,41 +232,6 @@ def run_spec(variant: Variant, dataset: str, seed: int, budget: Budget) -> dict[
 # ----------------------------------------------------------------------------------------------- one run
 
 
-def make_curve_callback(eval_env, n_eval_episodes: int, eval_freq: int, log_path: str):
-    """
-    SB3's ``EvalCallback`` with the paper's stochastic selection (``deterministic=False``), timing its evaluations
-    so that training time leaves them out. ``EvalCallback`` reads success from ``info["is_success"]`` and keeps its
-    results only with a ``log_path`` (its ``evaluations.npz`` goes there).
-    """
-    from stable_baselines3.common.callbacks import EvalCallback
-
-    class CurveCallback(EvalCallback):
-        def __init__(self):
-            super().__init__(
-                eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path,
-                deterministic=False, verbose=0, warn=False,
-            )
-            self.eval_seconds = 0.0
-
-        def _on_step(self) -> bool:
-            start = time.perf_counter()
-            n_evaluations = len(self.evaluations_timesteps)
-            continue_training = super()._on_step()
-            if len(self.evaluations_timesteps) > n_evaluations:
-                self.eval_seconds += time.perf_counter() - start
-            return continue_training
-
-        def curve(self) -> dict[str, list]:
-            return {
-                "gradient_steps": [int(step) for step in self.evaluations_timesteps],
-                "success_rate": [float(np.mean(flags)) for flags in self.evaluations_successes],
-                "mean_return": [float(np.mean(returns)) for returns in self.evaluations_results],
-                "mean_length": [float(np.mean(lengths)) for lengths in self.evaluations_length],
-            }
-
-    return CurveCallback()
-
-
 def best_evaluation(curve: dict[str, list]) -> dict[str, Any] | None:
     """The curve's best evaluation by mean return, success rate breaking ties; None for an empty curve."""
     if not curve["gradient_steps"]:
@@ -312,7 +278,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     eval_env = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID))])
     eval_env.seed(seed + 1000)
     with tempfile.TemporaryDirectory(prefix="navigation_eval_") as log_dir:
-        callback = make_curve_callback(
+        callback = CurveCallback(
             eval_env, spec["n_eval_episodes"], spec["eval_freq"], os.path.join(log_dir, "evaluations")
         )
         start = time.perf_counter()
