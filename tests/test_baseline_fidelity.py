@@ -6,11 +6,9 @@ LN-ResNet denoiser, batch, AdamW actor and LayerNorm V; filtered behaviour cloni
 (final and best evaluation, stochastic selection, bootstrap intervals, the medium budget).
 """
 
-import importlib.util
 import json
 import math
 import warnings
-from pathlib import Path
 
 import minari
 import numpy as np
@@ -27,6 +25,7 @@ from sb3_coql.common.torch_layers import IDQL_LN_RESNET, ResidualBlock, build_de
 from sb3_coql.datasets import DatasetError, FilteredOfflineData, load_offline_data, top_episodes
 from sb3_coql.edp.edp import edp_awr_loss, reconstruction_log_likelihood
 from tests.algorithm_cases import OBSERVATIONS, CallCounter, assert_same_rollout, make_model
+from tests.benchmark_modules import load_benchmark
 from tests.good_bad import GOOD_BAD_ENV_ID, make_good_bad_dataset
 
 SHORT_CHAIN = {"n_diffusion_steps": 5, "beta_schedule": "vp"}
@@ -497,17 +496,9 @@ def test_any_algorithm_trains_on_the_top_episodes(algo_class, good_bad_env, good
 SCORED_ID = "test/good-bad-scored-v0"
 
 
-def _load_runner():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "d4rl_table.py"
-    spec = importlib.util.spec_from_file_location("d4rl_table", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def runner():
-    return _load_runner()
+    return load_benchmark("d4rl_table")
 
 
 @pytest.fixture(scope="module")

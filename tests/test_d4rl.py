@@ -1,10 +1,8 @@
 """The D4RL successors (mujoco/*, D4RL/pen/*, D4RL/kitchen/*) load by their Minari ids, Kitchen's dict observations are
 flattened alike in the data and the evaluation env, normalised scores follow D4RL, and the Table 1 runner resumes."""
 
-import importlib.util
 import json
 import types
-from pathlib import Path
 
 import gymnasium as gym
 import gymnasium_robotics
@@ -24,6 +22,7 @@ from sb3_coql.datasets import (
     reference_scores,
 )
 from sb3_coql.datasets.d4rl import KITCHEN_OBSERVATION_KEYS, flatten_observation_batch, observation_keys
+from tests.benchmark_modules import load_benchmark
 
 gym.register_envs(gymnasium_robotics)
 
@@ -172,16 +171,8 @@ def test_kitchen_model_trains_with_recovered_env_and_scores_each_episode(d4rl_su
     np.testing.assert_array_equal(again.returns, result.returns)
 
 
-def _load_runner():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "d4rl_table.py"
-    spec = importlib.util.spec_from_file_location("d4rl_table", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_runner_resumes_a_killed_run_and_skips_finished_ones(d4rl_successors, tmp_path, monkeypatch):
-    runner = _load_runner()
+    runner = load_benchmark("d4rl_table")
     iql = runner.Configuration("IQL", "iql", {"batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}})
     run = {"steps": 30, "n_eval_episodes": 1, "checkpoint_every": 10}
     uninterrupted = runner.run_one(HOPPER, iql, 0, tmp_path / "uninterrupted", **run)
@@ -217,7 +208,7 @@ def test_runner_resumes_a_killed_run_and_skips_finished_ones(d4rl_successors, tm
 
 
 def test_table_puts_published_numbers_only_beside_the_same_data():
-    runner = _load_runner()
+    runner = load_benchmark("d4rl_table")
     configurations = (runner.Configuration("IQL", "iql"),)
     results = [
         {

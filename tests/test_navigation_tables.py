@@ -1,25 +1,17 @@
 """benchmarks/navigation_tables.py without training: its resume logic, its intervals, its report of the runs present."""
-
 import dataclasses
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.benchmark_modules import load_benchmark
+
 DATASET = "navigation/noisy-v1"
 
 
-def _load_benchmark():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "navigation_tables.py"
-    spec = importlib.util.spec_from_file_location("navigation_tables", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-tables = _load_benchmark()
+tables = load_benchmark("navigation_tables")
 BUDGET = tables.Budget("custom", steps=20, eval_freq=10, n_eval_episodes=2, n_final_episodes=3, seeds=(0, 1))
 
 

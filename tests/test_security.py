@@ -24,7 +24,6 @@ import sys
 import time
 import warnings
 import zipfile
-from importlib import util as import_util
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +52,7 @@ from sb3_coql.files import (
     remove_stale_temporaries,
 )
 from tests.algorithm_cases import make_model
+from tests.benchmark_modules import load_benchmark
 from tests.good_bad import GoodBadEnv, make_good_bad_dataset
 
 OBSERVATIONS = np.random.default_rng(0).uniform(-1, 1, (5, 2)).astype(np.float32)
@@ -877,23 +877,13 @@ def test_loading_an_id_whose_build_died_says_what_it_found_and_what_to_run(tmp_p
         load_offline_data("sb3coql/ant/medium-v0")
 
 
-def _results_io():
-    """benchmarks/results_io.py, loaded by path as the benchmarks load it (benchmarks/ is not a package)."""
-    spec = import_util.spec_from_file_location(
-        "results_io", Path(__file__).resolve().parents[1] / "benchmarks" / "results_io.py"
-    )
-    module = import_util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _temporaries_of(pid: int, folder: Path) -> list[Path]:
     return [p for p in folder.iterdir() if f"-{pid}." in p.name and p.name.endswith(".tmp")]
 
 
 @needs_fork
 def test_a_benchmark_killed_while_writing_its_report_keeps_the_previous_report_whole(tmp_path):
-    results_io = _results_io()
+    results_io = load_benchmark("results_io")
     output = tmp_path / "report"
     # Large enough that a write takes a while, so that kills land mid-write.
     rows = [{"seed": i, "returns": np.random.default_rng(i).random(64).tolist()} for i in range(2000)]
