@@ -102,16 +102,28 @@ class OfflinePolicy(BasePolicy):
             self.value_net = ValueNetwork(self.features_dim, self.critic_net_arch, self.critic_activation_fn)
             self.value_net.optimizer = self.make_optimizer(self.value_net, lr_schedule)
 
-    def make_optimizer(self, module: nn.Module, lr_schedule: Schedule) -> th.optim.Optimizer:
+    def make_optimizer(
+        self,
+        module: nn.Module,
+        lr_schedule: Schedule,
+        optimizer_class: type[th.optim.Optimizer] | None = None,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ) -> th.optim.Optimizer:
         """
         ``optimizer_class`` over ``module``'s parameters. Optimizers that have a multi-tensor implementation
         (Adam, AdamW, ...) use it unless ``optimizer_kwargs`` chooses: PyTorch defaults to it on CUDA only, and
         on CPU too it is the same update in a few batched ops instead of a dozen per parameter tensor.
+
+        :param module: the network to optimise
+        :param lr_schedule: its learning rate schedule (the optimizer starts at ``lr_schedule(1)``)
+        :param optimizer_class: the optimizer of this network (None: the policy's ``optimizer_class``)
+        :param optimizer_kwargs: its arguments, excluding the learning rate (None: the policy's ``optimizer_kwargs``)
         """
-        kwargs = dict(self.optimizer_kwargs)
-        if "foreach" in inspect.signature(self.optimizer_class).parameters and not {"foreach", "fused"} & set(kwargs):
+        optimizer_class = self.optimizer_class if optimizer_class is None else optimizer_class
+        kwargs = dict(self.optimizer_kwargs if optimizer_kwargs is None else optimizer_kwargs)
+        if "foreach" in inspect.signature(optimizer_class).parameters and not {"foreach", "fused"} & set(kwargs):
             kwargs["foreach"] = True
-        return self.optimizer_class(module.parameters(), lr=lr_schedule(1), **kwargs)
+        return optimizer_class(module.parameters(), lr=lr_schedule(1), **kwargs)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

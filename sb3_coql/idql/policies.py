@@ -85,12 +85,11 @@ class IDQLPolicy(DiffusionPolicy):
         super()._build(lr_schedule)
         if self.actor_weight_decay > 0:
             kwargs = {**self.optimizer_kwargs, "weight_decay": self.actor_weight_decay}
-            # The multi-tensor update unless optimizer_kwargs chooses, as OfflinePolicy.make_optimizer.
-            if not {"foreach", "fused"} & set(kwargs):
-                kwargs["foreach"] = True
-            self.actor.optimizer = th.optim.AdamW(self.actor.parameters(), lr=lr_schedule(1), **kwargs)
+            self.actor.optimizer = self.make_optimizer(self.actor, lr_schedule, th.optim.AdamW, kwargs)
         if self.value_layer_norm and self.use_value_function:
-            # OfflinePolicy builds V without a LayerNorm; this one replaces it before any training.
+            # OfflinePolicy builds V without a LayerNorm; this one replaces it before any training. Built here, after
+            # the actor, rather than once in OfflinePolicy: that would move V's initial weights in the seeded
+            # random stream and change the results of every seeded run with value_layer_norm.
             self.value_net = ValueNetwork(
                 self.features_dim, self.critic_net_arch, self.critic_activation_fn, layer_norm=True
             )
