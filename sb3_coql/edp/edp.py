@@ -109,12 +109,8 @@ class EDP(DiffusionQL):
         (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning), or a
         schedule of it (e.g. SB3's ``LinearSchedule``) called with the online buffer's free capacity
         ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
-    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps.
-        ``"policy"`` (the default): the offline policy explores as ``predict(obs, deterministic=False)`` does (the
-        stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
-        uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
-        the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
-        a behaviour it never shows
+    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps: ``"policy"`` (default,
+        the offline policy's stochastic selection) or ``"random"`` (SB3's uniform actions); the base class says why
     :param policy_improvement: "td3bc" (Q maximisation on a^_0, TD3 critic) or "iql" (advantage-weighted
         denoising, IQL critic)
     :param eta: "td3bc" only: weight of the normalised Q term against the denoising loss (EDP's ``alpha``)

@@ -69,12 +69,8 @@ class IDQL(OfflineAlgorithm):
         (0.5: RLPD's symmetric sampling; None: uniform over offline and online data, as IQL's fine-tuning), or a
         schedule of it (e.g. SB3's ``LinearSchedule``) called with the online buffer's free capacity
         ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
-    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps.
-        ``"policy"`` (the default): the offline policy explores as ``predict(obs, deterministic=False)`` does (the
-        stochastic energy-based selection of the diffusion methods, IQL's Gaussian sample); ``"random"``: SB3's
-        uniformly random actions, as in SAC. SAC warms up at random because its fresh policy knows nothing; here
-        the policy is the reason to fine-tune, and uniform actions would fill the first updates' online data with
-        a behaviour it never shows
+    :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps: ``"policy"`` (default,
+        the offline policy's stochastic selection) or ``"random"`` (SB3's uniform actions); the base class says why
     :param expectile: the expectile tau of V's asymmetric loss (Eq. 5-6), also the tau of the selection weights
     :param actor_ema_tau: rate of an exponential moving average of the actor, updated after every actor step, that
         ``predict`` samples the candidates with (IDQL: ``actor_tau`` 0.001 from the first update,
