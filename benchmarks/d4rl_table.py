@@ -504,33 +504,33 @@ def markdown_table(report: dict[str, Any]) -> str:
         "| dataset | configuration | final | best during training | seeds | evaluated every |",
         "|---|---|---|---|---|---|",
     ]
-    for row in report["rows"]:
-        for label in labels:
-            cell = row["cells"][label]
-            if cell["mean"] is None:
-                continue
-            lines.append(
-                f"| {row['dataset']} | {label} | {_with_interval(cell['mean'], cell['ci'])} "
-                f"| {_with_interval(cell['best_mean'], cell['best_ci'])} | {len(cell['seeds'])} "
-                f"| {', '.join(map(str, cell['eval_every'])) or '—'} |"
-            )
+    for row, label, cell in _finished_cells(report, labels):
+        lines.append(
+            f"| {row['dataset']} | {label} | {_with_interval(cell['mean'], cell['ci'])} "
+            f"| {_with_interval(cell['best_mean'], cell['best_ci'])} | {len(cell['seeds'])} "
+            f"| {', '.join(map(str, cell['eval_every'])) or '—'} |"
+        )
     lines += [
         "",
         "| dataset | configuration | seeds | gradient steps | train s | eval s |",
         "|---|---|---|---|---|---|",
     ]
+    for row, label, cell in _finished_cells(report, labels):
+        lines.append(
+            f"| {row['dataset']} | {label} | {', '.join(map(str, cell['seeds']))} | "
+            f"{', '.join(map(str, cell['gradient_steps']))} "
+            f"| {', '.join(f'{s:.0f}' for s in cell['train_seconds'])} "
+            f"| {', '.join(f'{s:.0f}' for s in cell['eval_seconds'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _finished_cells(report: dict[str, Any], labels: list[str]):
+    """(row, label, cell) of every cell of the report with at least one finished run, in table order."""
     for row in report["rows"]:
         for label in labels:
-            cell = row["cells"][label]
-            if cell["mean"] is None:
-                continue
-            lines.append(
-                f"| {row['dataset']} | {label} | {', '.join(map(str, cell['seeds']))} | "
-                f"{', '.join(map(str, cell['gradient_steps']))} "
-                f"| {', '.join(f'{s:.0f}' for s in cell['train_seconds'])} "
-                f"| {', '.join(f'{s:.0f}' for s in cell['eval_seconds'])} |"
-            )
-    return "\n".join(lines) + "\n"
+            if row["cells"][label]["mean"] is not None:
+                yield row, label, row["cells"][label]
 
 
 def learning_curves(results: list[dict[str, Any]], dataset_id: str, label: str) -> tuple[np.ndarray, np.ndarray]:
