@@ -81,10 +81,12 @@ def test_diffusion_ql_keeps_its_critic_at_3e4_when_the_actor_takes_the_datasets_
         ("min_max", lambda r: 2 * (r - r.min()) / (r.max() - r.min()) - 1),  # EDP, diffusion/trainer.py:451-453
     ],
 )
-@pytest.mark.parametrize("algo_class", [DiffusionQL, EDP])
+# Every algorithm that reads rewards has it from the base (DiffusionBC reads none).
+@pytest.mark.parametrize("algo_class", [DiffusionQL, EDP, CoQL, IDQL, IQL])
 def test_reward_normalization_transforms_every_training_reward(
     algo_class, mode, expected, good_bad_env, good_bad_dataset
 ):
+    chain = {} if algo_class is IQL else SHORT_CHAIN
     model = make_model(
         algo_class,
         good_bad_env,
@@ -92,7 +94,7 @@ def test_reward_normalization_transforms_every_training_reward(
         reward_normalization=mode,
         reward_scale=2.0,
         reward_bias=0.5,
-        **SHORT_CHAIN,
+        **chain,
     )
     rewards = good_bad_dataset["rewards"].astype(np.float64)
     stored = model.offline_buffer.rewards.squeeze(1).numpy()

@@ -5,7 +5,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar, get_args
 
 import numpy as np
 import torch as th
@@ -49,6 +49,35 @@ def cosine_decay(step: int, decay_steps: int) -> float:
 # IQL (Kostrikov et al. 2022) rescales locomotion rewards so that the dataset's returns span this range.
 IQL_RETURN_RANGE = 1000.0
 
+RewardNormalization = Literal["standardize", "min_max"]
+
+
+def reward_normalization(rewards: np.ndarray, mode: RewardNormalization) -> tuple[float, float]:
+    """
+    (scale, bias) such that scale * r + bias is the dataset's rewards normalised by ``mode``:
+
+    - ``"standardize"``: (r - mean) / std, Diffusion-QL's ``reward_tune='normalize'`` on pen
+      (utils/data_sampler.py:25-26; torch's ``std`` is the unbiased one);
+    - ``"min_max"``: 2 (r - min) / (max - min) - 1, the rewards mapped onto [-1, 1] as EDP does on Kitchen and
+      Adroit (diffusion/trainer.py:451-453).
+
+    :param rewards: every reward of the dataset
+    :param mode: "standardize" or "min_max"
+    :raises DatasetError: when the rewards are constant, so that they have no scale to normalise by
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    if mode == "standardize":
+        center, spread = rewards.mean(), rewards.std(ddof=1) if len(rewards) > 1 else 0.0
+    else:
+        center, spread = (rewards.max() + rewards.min()) / 2, (rewards.max() - rewards.min()) / 2
+    if not spread > 0:
+        raise DatasetError(
+            f"reward_normalization={mode!r} needs rewards that vary, but every reward of the dataset is "
+            f"{rewards[0] if len(rewards) else 'absent'}. Fix: set reward_normalization=None (and reward_scale / "
+            "reward_bias if the rewards need a transform)."
+        )
+    return float(1 / spread), float(-center / spread)
+
 
 class TrainingDivergedError(FloatingPointError, ValueError):
     """
@@ -68,6 +97,19 @@ def check_offline_data_ratio(ratio: OfflineDataRatio) -> None:
             f"offline_data_ratio must lie in [0, 1] (the share of each batch drawn from the offline data), be None "
             f"(uniform over offline and online data) or be a schedule such as LinearSchedule(1.0, 0.5, 0.1), "
             f"got {ratio!r}"
+        )
+
+
+def check_reward_normalization(mode: Any, normalize_returns: bool) -> None:
+    """Refuse an unknown ``reward_normalization`` and one combined with ``normalize_returns`` (both rescale)."""
+    if mode not in (None, *get_args(RewardNormalization)):
+        raise ValueError(
+            f"Unknown reward_normalization {mode!r}: choose one of {[None, *get_args(RewardNormalization)]}"
+        )
+    if mode is not None and normalize_returns:
+        raise ValueError(
+            f"reward_normalization={mode!r} and normalize_returns=True both rescale the rewards. "
+            "Fix: choose one of them."
         )
 
 
@@ -137,6 +179,9 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     :param reward_bias: see ``reward_scale`` (IQL uses -1 on AntMaze)
     :param normalize_returns: multiply rewards by 1000 / (max return - min return) of the dataset's episodes,
         as IQL does on locomotion (applied on top of ``reward_scale``)
+    :param reward_normalization: normalise the dataset's rewards before ``reward_scale`` and ``reward_bias``:
+        "standardize" ((r - mean) / std, Diffusion-QL's ``reward_tune='normalize'`` on pen), "min_max" (onto
+        [-1, 1], EDP's Kitchen and Adroit) or None (rewards as they are); see :func:`reward_normalization`
     :param policy_kwargs: additional arguments to be passed to the policy on creation
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
@@ -180,6 +225,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         reward_scale: float = 1.0,
         reward_bias: float = 0.0,
         normalize_returns: bool = False,
+        reward_normalization: RewardNormalization | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -189,6 +235,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     ):
         check_offline_data_ratio(offline_data_ratio)
         check_warmup_actions(warmup_actions)
+        check_reward_normalization(reward_normalization, normalize_returns)
         offline_data = load_offline_data(dataset) if dataset is not None else None
         env = resolve_env(env, offline_data)
         super().__init__(
@@ -216,6 +263,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         self.reward_scale = reward_scale
         self.reward_bias = reward_bias
         self.normalize_returns = normalize_returns
+        self.reward_normalization = reward_normalization
         self.offline_data_ratio = offline_data_ratio
         self.warmup_actions = warmup_actions
         self.offline_buffer = None
@@ -298,9 +346,13 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
 
     def _reward_transform_for(self, data: OfflineData) -> tuple[float, float]:
         """
-        (scale, bias) of every training reward, r -> scale * r + bias: ``reward_scale`` (times IQL's return
-        normalisation when ``normalize_returns``) and ``reward_bias``; subclasses may derive them from ``data``.
+        (scale, bias) of every training reward, r -> scale * r + bias: ``reward_scale`` times the rewards
+        normalised by ``reward_normalization`` or IQL's return normalisation (``normalize_returns``), plus
+        ``reward_bias``.
         """
+        if self.reward_normalization is not None:
+            normalization_scale, normalization_bias = reward_normalization(data.rewards, self.reward_normalization)
+            return self.reward_scale * normalization_scale, self.reward_scale * normalization_bias + self.reward_bias
         if not self.normalize_returns:
             return self.reward_scale, self.reward_bias
         returns = data.episode_returns
@@ -390,6 +442,15 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
             )
         return self.offline_buffer
 
+    def _sample_window_batch(self, batch_size: int, generator: th.Generator | None) -> TrainingBatch:
+        """A minibatch of H-step windows of the dataset with their H-step returns and bootstraps (Eq. 12)."""
+        windows = self._require_offline_buffer().sample_windows(batch_size, self.chunk_size, generator)
+        returns = discounted_chunk_returns(windows.rewards, self.gamma)
+        bootstrap_discounts = chunk_bootstrap_discounts(windows.dones, self.gamma, self.chunk_size)
+        return self._training_batch(
+            windows.observations, windows.actions, returns, bootstrap_discounts, windows.next_observations
+        )
+
     def _sample_training_batch(self, batch_size: int) -> TrainingBatch:
         """
         A minibatch of single transitions (H = 1) or of H-step windows (Eq. 12), see :class:`TrainingBatch`;
@@ -400,12 +461,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         """
         buffer = self._require_offline_buffer()
         if self.chunk_size > 1:
-            windows = buffer.sample_windows(batch_size, self.chunk_size, self.train_generator)
-            returns = discounted_chunk_returns(windows.rewards, self.gamma)
-            bootstrap_discounts = chunk_bootstrap_discounts(windows.dones, self.gamma, self.chunk_size)
-            return self._training_batch(
-                windows.observations, windows.actions, returns, bootstrap_discounts, windows.next_observations
-            )
+            return self._sample_window_batch(batch_size, self.train_generator)
         n_offline = self._n_offline_samples(batch_size)
         samples = [buffer.sample(n_offline, self.train_generator)] if n_offline > 0 else []
         if n_offline < batch_size:

@@ -1,9 +1,8 @@
 """Diffusion-QL: a TD3-style twin critic and a diffusion policy trained with the denoising loss plus a
 Q-maximisation term whose gradient flows through the whole reverse chain."""
 
-from typing import Any, ClassVar, Literal, get_args
+from typing import Any, ClassVar
 
-import numpy as np
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
@@ -12,10 +11,10 @@ from stable_baselines3.common.utils import FloatSchedule, polyak_update, update_
 from sb3_coql.common.critics import twin_q_min
 from sb3_coql.common.diffusion import BetaScheduleName
 from sb3_coql.common.losses import critic_loss, mean_denoising_loss
-from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, WarmupActions
+from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, RewardNormalization, WarmupActions
 from sb3_coql.common.type_aliases import NoisedPrediction, TrainingBatch
 from sb3_coql.common.utils import gradient_step
-from sb3_coql.datasets.offline_data import DatasetError, DatasetSource, OfflineData
+from sb3_coql.datasets.offline_data import DatasetSource
 from sb3_coql.diffusion_ql.policies import DiffusionQLPolicy, MlpPolicy
 
 # Next-state actions sampled per next state for the max-Q backup (agents/ql_diffusion.py:117-123, repeats=10).
@@ -23,36 +22,6 @@ MAX_Q_BACKUP_SAMPLES = 10
 # Diffusion-QL's critic Adam has a fixed rate whatever the dataset's actor rate (agents/ql_diffusion.py:87,
 # ``lr=3e-4``, where the actor's at :74 takes main.py's per-dataset ``lr``: 3e-5 on pen).
 DIFFUSION_QL_CRITIC_LEARNING_RATE = 3e-4
-
-RewardNormalization = Literal["standardize", "min_max"]
-
-
-def reward_normalization(rewards: np.ndarray, mode: RewardNormalization) -> tuple[float, float]:
-    """
-    (scale, bias) such that scale * r + bias is the dataset's rewards normalised by ``mode``:
-
-    - ``"standardize"``: (r - mean) / std, Diffusion-QL's ``reward_tune='normalize'`` on pen
-      (utils/data_sampler.py:25-26; torch's ``std`` is the unbiased one);
-    - ``"min_max"``: 2 (r - min) / (max - min) - 1, the rewards mapped onto [-1, 1] as EDP does on Kitchen and
-      Adroit (diffusion/trainer.py:451-453).
-
-    :param rewards: every reward of the dataset
-    :param mode: "standardize" or "min_max"
-    :raises DatasetError: when the rewards are constant, so that they have no scale to normalise by
-    """
-    rewards = np.asarray(rewards, dtype=np.float64)
-    if mode == "standardize":
-        center, spread = rewards.mean(), rewards.std(ddof=1) if len(rewards) > 1 else 0.0
-    else:
-        center, spread = (rewards.max() + rewards.min()) / 2, (rewards.max() - rewards.min()) / 2
-    if not spread > 0:
-        raise DatasetError(
-            f"reward_normalization={mode!r} needs rewards that vary, but every reward of the dataset is "
-            f"{rewards[0] if len(rewards) else 'absent'}. Fix: set reward_normalization=None (and reward_scale / "
-            "reward_bias if the rewards need a transform)."
-        )
-    return float(1 / spread), float(-center / spread)
-
 
 def normalized_q_loss(q_value: th.Tensor, normalizing_q_value: th.Tensor) -> th.Tensor:
     """
@@ -203,16 +172,6 @@ class DiffusionQL(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        if reward_normalization not in (None, *get_args(RewardNormalization)):
-            raise ValueError(
-                f"Unknown reward_normalization {reward_normalization!r}: choose one of "
-                f"{[None, *get_args(RewardNormalization)]}"
-            )
-        if reward_normalization is not None and normalize_returns:
-            raise ValueError(
-                f"reward_normalization={reward_normalization!r} and normalize_returns=True both rescale the rewards. "
-                "Fix: choose one of them."
-            )
         super().__init__(
             policy,
             env,
@@ -231,6 +190,7 @@ class DiffusionQL(OfflineAlgorithm):
             reward_scale=reward_scale,
             reward_bias=reward_bias,
             normalize_returns=normalize_returns,
+            reward_normalization=reward_normalization,
             policy_kwargs=policy_kwargs,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -239,7 +199,6 @@ class DiffusionQL(OfflineAlgorithm):
             _init_setup_model=False,
         )
         self.critic_learning_rate = critic_learning_rate
-        self.reward_normalization = reward_normalization
         self.eta = eta
         self.max_q_backup = max_q_backup
         self.n_diffusion_steps = n_diffusion_steps
@@ -283,14 +242,6 @@ class DiffusionQL(OfflineAlgorithm):
         """``lr_schedule`` for every optimizer (SB3's), then ``critic_learning_rate`` for the critics' when set."""
         super()._update_learning_rate(optimizers)
         self._update_critic_learning_rate()
-
-    def _reward_transform_for(self, data: OfflineData) -> tuple[float, float]:
-        """``reward_scale * normalised(r) + reward_bias``, the normalisation being ``reward_normalization``'s."""
-        scale, bias = super()._reward_transform_for(data)
-        if self.reward_normalization is None:
-            return scale, bias
-        normalization_scale, normalization_bias = reward_normalization(data.rewards, self.reward_normalization)
-        return scale * normalization_scale, scale * normalization_bias + bias
 
     def _train_step(self, batch: TrainingBatch) -> dict[str, float]:
         """Critic, then actor on the updated critic, then the EMA actor and the target critic (Diffusion-QL's order)."""

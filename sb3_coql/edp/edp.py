@@ -13,11 +13,11 @@ from sb3_coql.common.critics import critic_gradient_step
 from sb3_coql.common.diffusion import BetaScheduleName, DiffusionSchedule
 from sb3_coql.common.iql_critic import train_iql_q, train_iql_value
 from sb3_coql.common.losses import advantage_weights, critic_loss, mean_denoising_loss
-from sb3_coql.common.offline_algorithm import OfflineDataRatio, WarmupActions
+from sb3_coql.common.offline_algorithm import OfflineDataRatio, RewardNormalization, WarmupActions
 from sb3_coql.common.type_aliases import NoisedPrediction, TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.datasets.offline_data import DatasetSource
-from sb3_coql.diffusion_ql.diffusion_ql import DiffusionQL, RewardNormalization, normalized_q_loss
+from sb3_coql.diffusion_ql.diffusion_ql import DiffusionQL, normalized_q_loss
 from sb3_coql.edp.policies import EDPPolicy, MlpPolicy
 
 PolicyImprovement = Literal["td3bc", "iql"]

@@ -11,7 +11,7 @@ from stable_baselines3.common.utils import polyak_update
 from sb3_coql.common.diffusion import BetaScheduleName
 from sb3_coql.common.iql_critic import train_iql_critic
 from sb3_coql.common.losses import denoising_loss
-from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, WarmupActions
+from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, RewardNormalization, WarmupActions
 from sb3_coql.common.type_aliases import TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.datasets.offline_data import DatasetSource
@@ -101,6 +101,9 @@ class IDQL(OfflineAlgorithm):
     :param reward_scale: every reward becomes ``reward_scale * r + reward_bias`` for training
     :param reward_bias: see ``reward_scale`` (IDQL uses -1 on AntMaze)
     :param normalize_returns: scale rewards by 1000 / (max - min episode return), as IDQL on locomotion
+    :param reward_normalization: normalise the dataset's rewards before ``reward_scale`` and ``reward_bias``:
+        "standardize" ((r - mean) / std, Diffusion-QL's ``reward_tune='normalize'`` on pen), "min_max" (onto
+        [-1, 1], EDP's Kitchen and Adroit) or None (rewards as they are)
     :param policy_kwargs: additional arguments to be passed to the policy on creation (network sizes...)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
@@ -144,6 +147,7 @@ class IDQL(OfflineAlgorithm):
         reward_scale: float = 1.0,
         reward_bias: float = 0.0,
         normalize_returns: bool = False,
+        reward_normalization: RewardNormalization | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -169,6 +173,7 @@ class IDQL(OfflineAlgorithm):
             reward_scale=reward_scale,
             reward_bias=reward_bias,
             normalize_returns=normalize_returns,
+            reward_normalization=reward_normalization,
             policy_kwargs=policy_kwargs,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
