@@ -281,6 +281,9 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         callback = CurveCallback(
             eval_env, spec["n_eval_episodes"], spec["eval_freq"], os.path.join(log_dir, "evaluations")
         )
+        if job.get("probe") is not None:
+            # A diagnosis's extra measurement at every evaluation (benchmarks/navigation_coql_stability.py).
+            callback._on_evaluation = lambda: job["probe"](model)
         start = time.perf_counter()
         model.learn(steps, callback=callback)
         learn_seconds = time.perf_counter() - start

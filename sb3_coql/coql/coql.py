@@ -11,7 +11,7 @@ from stable_baselines3.common.utils import polyak_update
 from sb3_coql.common.diffusion import BetaScheduleName
 from sb3_coql.common.iql_critic import train_iql_critic
 from sb3_coql.common.losses import advantage_weights, denoising_loss
-from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, WarmupActions
+from sb3_coql.common.offline_algorithm import OfflineAlgorithm, OfflineDataRatio, RewardNormalization, WarmupActions
 from sb3_coql.common.type_aliases import TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.coql.policies import CoQLPolicy, MlpPolicy
@@ -76,6 +76,10 @@ class CoQL(OfflineAlgorithm):
         "No Consistent Critic" ablation, which weights with Q(s, a_{t-1}) instead
     :param consistency_tau: EMA rate of the consistency target network of Eq. 10
     :param max_grad_norm: clip the policy's gradient norm to this value (None: no clipping)
+    :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0 (IQL's, IDQL's and
+        DiffusionBC's default); off by default, as the paper names no schedule for CoQL
+    :param actor_lr_decay_steps: the gradient steps (``num_timesteps``, over every ``learn`` call) after which
+        the decayed learning rate reaches 0; usually the run's total gradient steps
     :param chunk_size: H, the number of consecutive actions the policy denoises and the critics score as one
         chunk (Section 4.3); the critic learns from H-step windows with the H-step backup of Eq. 12. 1 is
         single actions
@@ -85,6 +89,9 @@ class CoQL(OfflineAlgorithm):
     :param reward_scale: every reward becomes ``reward_scale * r + reward_bias`` for training
     :param reward_bias: see ``reward_scale``
     :param normalize_returns: scale rewards by 1000 / (max - min episode return), as IQL on locomotion
+    :param reward_normalization: normalise the dataset's rewards before ``reward_scale`` and ``reward_bias``:
+        "standardize" ((r - mean) / std, Diffusion-QL's ``reward_tune='normalize'`` on pen), "min_max" (onto
+        [-1, 1], EDP's Kitchen and Adroit) or None (rewards as they are)
     :param policy_kwargs: additional arguments to be passed to the policy on creation (network sizes...)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages, 2 for debug messages
@@ -123,12 +130,15 @@ class CoQL(OfflineAlgorithm):
         use_consistent_critic: bool = True,
         consistency_tau: float = 0.005,
         max_grad_norm: float | None = None,
+        actor_lr_decay: bool = False,
+        actor_lr_decay_steps: int = 1_000_000,
         chunk_size: int = 1,
         n_action_steps: int | None = None,
         normalize_observations: bool = True,
         reward_scale: float = 1.0,
         reward_bias: float = 0.0,
         normalize_returns: bool = False,
+        reward_normalization: RewardNormalization | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
@@ -154,6 +164,7 @@ class CoQL(OfflineAlgorithm):
             reward_scale=reward_scale,
             reward_bias=reward_bias,
             normalize_returns=normalize_returns,
+            reward_normalization=reward_normalization,
             policy_kwargs=policy_kwargs,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -172,6 +183,7 @@ class CoQL(OfflineAlgorithm):
         self.use_consistent_critic = use_consistent_critic
         self.consistency_tau = consistency_tau
         self.max_grad_norm = max_grad_norm
+        self._set_actor_lr_decay(actor_lr_decay, actor_lr_decay_steps)
         self._set_chunking(chunk_size, n_action_steps)
         if _init_setup_model:
             self._setup_model()

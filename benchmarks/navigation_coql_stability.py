@@ -1,0 +1,159 @@
+"""Why CoQL rises and collapses on nav-slow (issue 13): its curve and its advantage weights, checkpoint by checkpoint.
+
+In the chunked navigation table (H = 4, k = 2, quick budget) CoQL and its no-consistent-critic ablation reach 0.7-1.0
+success on nav-slow at some evaluation and 0.0 at the next, and end at 0.0-0.8, while IDQL and BC, trained on the
+same critic settings and data, climb to 1.0 and stay there. Two differences are candidates:
+
+- the actor's learning rate: IDQL and BC decay it (cosine, over the run), CoQL keeps the zoo config's 1e-3;
+- the advantage weights exp(alpha (Q~ - V)) clipped at 100: if a few windows carry most of a batch's weight, each
+  update is an update on those few windows, at full learning rate.
+
+Every run trains one variant and, at each evaluation of its curve (SB3's ``EvalCallback``, the navigation tables'
+protocol), scores one fixed batch of 4096 windows: the weights exactly as ``CoQL._train_actor`` computes them (same
+reverse step, same Q~, a fixed generator) with their mean, max, share clipped and effective sample size
+(sum w)^2 / (n sum w^2), the share of the batch's weight carried by its top 1 % windows, and the spread of the
+data's own advantages Q(s, a) - V(s).
+
+    python benchmarks/navigation_coql_stability.py                      # the variants below, seeds 2 and 3
+    python benchmarks/navigation_coql_stability.py --report-only
+
+Writes ``benchmarks/results/navigation/coql_stability.{json,md}`` (runs in ``.../coql_stability/runs``).
+"""
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from navigation_tables import NAVIGATION_RESULTS, QUICK, Variant, run_name, run_spec, train_and_evaluate
+from results_io import run_metadata, write_report
+from sb3_coql.files import atomic_write_text
+
+DATASET = "navigation/slow-v1"
+SEEDS = (2, 3)
+CHUNKING = {"chunk_size": 4, "n_action_steps": 2}
+VARIANTS = (
+    Variant("CoQL", "coql", **CHUNKING),
+    Variant("CoQL, actor lr cosine decay", "coql", {"actor_lr_decay": True}, **CHUNKING),
+    Variant("CoQL, alpha = 1", "coql", {"temperature": 1.0}, **CHUNKING),
+)
+PROBE_BATCH = 4096
+OUTPUT = NAVIGATION_RESULTS / "coql_stability"
+
+
+def weight_statistics(model, batch) -> dict[str, float]:
+    """The advantage weights of ``CoQL._train_actor`` on ``batch`` (fixed generator), and the data's advantages."""
+    import torch as th
+
+    from sb3_coql.common.losses import advantage_weights
+
+    policy = model.policy
+    generator = th.Generator(device=model.device).manual_seed(0)
+    with th.no_grad():
+        features = batch.features
+        t, _, noisy, predicted_noise = policy.noised_prediction(features, batch.actions, generator)
+        noise = th.randn(noisy.shape, device=noisy.device, generator=generator)
+        less_noisy = policy.schedule.reverse_step(noisy, t, predicted_noise, noise)
+        value = model.value_net(features)
+        weights = advantage_weights(
+            policy.consistent_q_value(features, less_noisy, t - 1), value, model.temperature, model.max_weight
+        ).squeeze(-1)
+        data_advantage = (policy.q_value(features, batch.actions) - value).squeeze(-1)
+    w = weights.cpu().numpy().astype(np.float64)
+    top = np.sort(w)[::-1][: max(1, len(w) // 100)]
+    return {
+        "weight_mean": float(w.mean()),
+        "weight_max": float(w.max()),
+        "clipped_share": float(np.mean(w >= model.max_weight * (1 - 1e-6))),
+        "effective_sample_share": float(w.sum() ** 2 / (len(w) * np.sum(w**2))),
+        "top1pct_weight_share": float(top.sum() / w.sum()),
+        "data_advantage_std": float(data_advantage.std().item()),
+        "data_advantage_max": float(data_advantage.max().item()),
+    }
+
+
+def fixed_batch(model):
+    """The same windows at every evaluation, drawn with their own generator (the training RNG is left alone)."""
+    import torch as th
+
+    return model._sample_window_batch(PROBE_BATCH, th.Generator(device=model.device).manual_seed(12345))
+
+
+def probe_factory():
+    """A ``train_and_evaluate`` probe: weight statistics on one fixed batch at every evaluation."""
+
+    def probe(model) -> None:
+        if not hasattr(probe, "batch"):
+            probe.batch = fixed_batch(model)
+        probe.records.append({"gradient_steps": int(model.num_timesteps), **weight_statistics(model, probe.batch)})
+
+    probe.records = []
+    return probe
+
+
+def report(runs: Sequence[dict[str, Any]]) -> list[str]:
+    """Per variant and seed: the curve's success and, beside it, the weights' statistics at each evaluation."""
+    lines = [
+        "# CoQL on nav-slow: stability against the advantage weights",
+        "",
+        f"Dataset {DATASET}, H = 4, k = 2, the navigation tables' quick protocol (10k gradient steps, 10 episodes per",
+        "evaluation, stochastic selection); at each evaluation the advantage weights of one fixed batch of",
+        f"{PROBE_BATCH} windows. ESS: effective sample share (sum w)^2 / (n sum w^2); top 1 %: share of the batch's",
+        "weight on its 1 % heaviest windows. Written by `benchmarks/navigation_coql_stability.py`.",
+        "",
+    ]
+    for run in runs:
+        final = run["final"]["stochastic"]
+        lines += [
+            f"## {run['configuration']}, seed {run['seed']}: final success {final['success_rate']:.2f}, "
+            f"return {final['mean_return']:.1f}",
+            "",
+            "| step | success | return | mean w | clipped | ESS | top 1 % | std(Q - V) data |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        curve = run["curve"]
+        for i, probe in enumerate(run["probes"]):
+            lines.append(
+                f"| {probe['gradient_steps']} | {curve['success_rate'][i]:.1f} | {curve['mean_return'][i]:.1f} | "
+                f"{probe['weight_mean']:.2f} | {probe['clipped_share']:.3f} | {probe['effective_sample_share']:.2f} | "
+                f"{probe['top1pct_weight_share']:.2f} | {probe['data_advantage_std']:.2f} |"
+            )
+        lines.append("")
+    return lines
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    parser.add_argument("--only", nargs="+", default=None, help="variant labels to run")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    runs_dir = OUTPUT / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    variants = [v for v in VARIANTS if args.only is None or v.label in args.only]
+    for seed in args.seeds:
+        for variant in variants:
+            path = runs_dir / run_name(variant, DATASET, seed, QUICK.name)
+            if path.exists() or args.report_only:
+                continue
+            probe = probe_factory()
+            job = {
+                "spec": run_spec(variant, DATASET, seed, QUICK), "label": variant.label, "key": variant.key,
+                "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,
+            }
+            record = train_and_evaluate(job)
+            record["probes"] = probe.records
+            atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+    runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
+    order = {v.label: i for i, v in enumerate(VARIANTS)}
+    runs.sort(key=lambda run: (order.get(run["configuration"], 99), run["seed"]))
+    write_report({**run_metadata("navigation_coql_stability"), "runs": runs}, OUTPUT, report(runs))
+
+
+if __name__ == "__main__":
+    main()
