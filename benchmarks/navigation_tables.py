@@ -246,6 +246,30 @@ def best_evaluation(curve: dict[str, list]) -> dict[str, Any] | None:
     }
 
 
+def run_arguments(spec: dict[str, Any]) -> dict[str, Any]:
+    """The constructor arguments of a run: the zoo config's Navigation-v0 entry, the variant's and the chunking."""
+    import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
+    from sb3_coql import ALGORITHMS
+    from sb3_coql.common.hyperparameters import load_hyperparameters
+
+    _, hyperparameters = load_hyperparameters(spec["algo"], ENV_ID, dataset=spec["dataset"])
+    parameters = inspect.signature(ALGORITHMS[spec["algo"]]).parameters
+    if "actor_lr_decay" in parameters and {**hyperparameters, **spec["arguments"]}.get(
+        "actor_lr_decay", parameters["actor_lr_decay"].default
+    ):
+        # The actor's learning-rate decay (IQL, IDQL and BC by default) spans the run's budget, whatever it is.
+        hyperparameters["actor_lr_decay_steps"] = spec["steps"]
+    arguments = {**hyperparameters, **spec["arguments"]}
+    if spec["chunk_size"] > 1:
+        arguments.update(chunk_size=spec["chunk_size"], n_action_steps=spec["n_action_steps"])
+    return arguments
+
+
+def recorded_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
+    """``arguments`` as a run's JSON records them (``hyperparameters``)."""
+    return json.loads(json.dumps(arguments, default=repr))
+
+
 def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     """One run, the same for every table: train one configuration on one dataset with its curve, evaluate it with
     the stochastic and the arg-max selection, write its JSON to ``job["path"]`` and return it."""
@@ -257,20 +281,13 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
     from sb3_coql import ALGORITHMS
     from sb3_coql.common.evaluation import evaluate_with_success
-    from sb3_coql.common.hyperparameters import load_hyperparameters
     from sb3_coql.datasets import load_offline_data
 
     th.set_num_threads(1)
     started_at, wall_start = utc_now(), time.perf_counter()
     spec, seed, steps = job["spec"], job["spec"]["seed"], job["spec"]["steps"]
     algorithm = ALGORITHMS[spec["algo"]]
-    _, hyperparameters = load_hyperparameters(spec["algo"], ENV_ID, dataset=spec["dataset"])
-    if "actor_lr_decay_steps" in inspect.signature(algorithm).parameters:
-        # IQL, IDQL and BC decay the actor's learning rate over the whole run, whatever its budget.
-        hyperparameters["actor_lr_decay_steps"] = steps
-    arguments = {**hyperparameters, **spec["arguments"]}
-    if spec["chunk_size"] > 1:
-        arguments.update(chunk_size=spec["chunk_size"], n_action_steps=spec["n_action_steps"])
+    arguments = run_arguments(spec)
     env = gym.make(ENV_ID)
     data = load_offline_data(spec["dataset"], env.observation_space, env.action_space)
     model = algorithm("MlpPolicy", env, dataset=data, seed=seed, device=job["device"], **arguments)
@@ -319,7 +336,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         "budget": job["budget"],
         "spec": spec,
         "selection": selection,
-        "hyperparameters": json.loads(json.dumps(arguments, default=repr)),
+        "hyperparameters": recorded_arguments(arguments),
         "hyperparameter_source": f"sb3_coql/zoo/configs/{spec['algo']}.yml[{ENV_ID}]",
         "device": str(model.device),
         "train_seconds": round(learn_seconds - callback.eval_seconds, 1),
@@ -392,6 +409,13 @@ def plan_runs(
                             f"ones asked for. Fix: give this budget its own --runs-dir, or delete the file to train it "
                             "again."
                         )
+                    stale = stale_arguments(run, spec)
+                    if stale:
+                        raise SystemExit(
+                            f"{path} was trained with hyperparameters the zoo config no longer gives ({stale}). Fix: "
+                            "move the stale runs out of the runs folder (keep them if a report cites them) or "
+                            "delete them, and run again."
+                        )
                     finished.append(run)
                     continue
                 reused = reusable_run(name, spec, reuse_dirs)
@@ -410,6 +434,13 @@ def plan_runs(
     return jobs, finished
 
 
+def stale_arguments(run: dict[str, Any], spec: dict[str, Any]) -> str:
+    """What differs between the arguments ``run`` was trained with and those its spec resolves to today."""
+    found, wanted = run.get("hyperparameters", {}), recorded_arguments(run_arguments(spec))
+    changed = sorted(key for key in {*found, *wanted} if found.get(key) != wanted.get(key))
+    return ", ".join(f"{key} {found.get(key)!r} instead of {wanted.get(key)!r}" for key in changed)
+
+
 def different_settings(found: dict[str, Any], wanted: dict[str, Any]) -> str:
     changed = [key for key in wanted if found.get(key) != wanted[key]]
     return ", ".join(f"{key} {found.get(key)!r} instead of {wanted[key]!r}" for key in changed)
@@ -419,8 +450,10 @@ def reusable_run(name: str, spec: dict[str, Any], reuse_dirs: Sequence[Path]) ->
     """The first finished run named ``name`` in ``reuse_dirs`` with exactly this spec, if any."""
     for folder in reuse_dirs:
         candidate = folder / name
-        if candidate.is_file() and json.loads(candidate.read_text()).get("spec") == spec:
-            return candidate
+        if candidate.is_file():
+            run = json.loads(candidate.read_text())
+            if run.get("spec") == spec and not stale_arguments(run, spec):
+                return candidate
     return None
 
 

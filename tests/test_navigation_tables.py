@@ -27,6 +27,7 @@ def finished_run(variant, seed: int, success: float, mean_return: float, budget=
         "budget": budget.name,
         "spec": spec,
         "selection": {"n_action_samples": 50, "selection_temperature": 1.0},
+        "hyperparameters": tables.recorded_arguments(tables.run_arguments(spec)),
         "train_seconds": 2.0,
         "eval_seconds": 1.0,
         "curve": {"gradient_steps": [10, 20], "success_rate": [0.0, success], "mean_return": [-100.0, mean_return]},
@@ -68,6 +69,20 @@ def test_resume_skips_finished_runs_reuses_identical_ones_and_refuses_other_sett
     changed = dataclasses.replace(BUDGET, n_final_episodes=7)
     with pytest.raises(SystemExit, match=r"n_final_episodes 3 instead of 7.*--runs-dir"):
         tables.plan_runs(variants, [DATASET], changed, runs_dir)
+
+
+def test_a_run_trained_with_another_zoo_config_is_neither_resumed_nor_reused(tmp_path):
+    """A finished run whose recorded hyperparameters differ from what the zoo config gives today is stale."""
+    runs_dir, other_table = tmp_path / "runs", tmp_path / "other" / "runs"
+    stale = finished_run(tables.COQL, 0, 1.0, -30.0)
+    stale["hyperparameters"] = {**stale["hyperparameters"], "learning_rate": 0.0003}
+    write_run(other_table, stale)
+    jobs, finished = tables.plan_runs([tables.COQL], [DATASET], BUDGET, runs_dir, [other_table])
+    assert not finished and [job["spec"]["seed"] for job in jobs] == [0, 1]
+
+    write_run(runs_dir, stale)
+    with pytest.raises(SystemExit, match=r"hyperparameters the zoo config no longer gives \(learning_rate 0.0003"):
+        tables.plan_runs([tables.COQL], [DATASET], BUDGET, runs_dir)
 
 
 def test_intervals_contain_the_mean_and_probability_of_improvement_orders_seeds():
