@@ -384,12 +384,15 @@ def plan_runs(
     runs_dir: Path,
     reuse_dirs: Sequence[Path] = (),
     device: str = "auto",
+    allow_stale: bool = False,
 ) -> tuple[list[dict], list[dict]]:
     """
     The jobs still to train and the runs already finished, seed by seed (so that a budget cut short still has every
     configuration on the same seeds), the slowest configurations of each seed first. A run finished in one of
     ``reuse_dirs`` with the same spec is copied into ``runs_dir`` instead of trained again.
 
+    :param allow_stale: count runs trained with hyperparameters the zoo config no longer gives (``--report-only``
+        on a folder of archived runs), with a warning, instead of refusing them
     :raises SystemExit: when ``runs_dir`` holds a run of the same name with other settings
     """
     slowest_first = ("coql", "diffusion_ql", "edp", "idql", "iql", "diffusion_bc")
@@ -410,7 +413,9 @@ def plan_runs(
                             "again."
                         )
                     stale = stale_arguments(run, spec)
-                    if stale:
+                    if stale and allow_stale:
+                        print(f"warning: {path.name} was trained with other hyperparameters: {stale}", flush=True)
+                    elif stale:
                         raise SystemExit(
                             f"{path} was trained with hyperparameters the zoo config no longer gives ({stale}). Fix: "
                             "move the stale runs out of the runs folder (keep them if a report cites them) or "
@@ -1005,7 +1010,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if runs_dir.resolve() != default_runs_dir.resolve():
         reuse_dirs = []
 
-    jobs, finished = plan_runs(variants, datasets, budget, runs_dir, reuse_dirs, args.device)
+    jobs, finished = plan_runs(variants, datasets, budget, runs_dir, reuse_dirs, args.device, args.report_only)
     if args.report_only:
         jobs = []
     print(

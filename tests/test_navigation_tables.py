@@ -83,6 +83,9 @@ def test_a_run_trained_with_another_zoo_config_is_neither_resumed_nor_reused(tmp
     write_run(runs_dir, stale)
     with pytest.raises(SystemExit, match=r"hyperparameters the zoo config no longer gives \(learning_rate 0.0003"):
         tables.plan_runs([tables.COQL], [DATASET], BUDGET, runs_dir)
+    # --report-only on archived runs reports them.
+    _, finished = tables.plan_runs([tables.COQL], [DATASET], BUDGET, runs_dir, allow_stale=True)
+    assert [run["seed"] for run in finished] == [0]
 
 
 def test_intervals_contain_the_mean_and_probability_of_improvement_orders_seeds():

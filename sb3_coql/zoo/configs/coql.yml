@@ -11,6 +11,12 @@ sb3_coql/Navigation-v0:
   # both seeds tried reach the goal in every evaluation episode at 10k (measured on the v0 data, 2026-12-13;
   # the v1 tables: benchmarks/results/navigation/).
   learning_rate: 0.001
+  # The actor's cosine learning-rate decay over the budget, as IDQL's, BC's and IQL's entries, so the navigation
+  # tables compare policy updates only. Measured (benchmarks/results/navigation/coql_stability.md, chunked nav-slow,
+  # seed 3): at a constant 1e-3 CoQL reached 1.00 success at 7k steps and 0.00 at 9k-10k (final 0.00), with the
+  # decay 0.74 at 10k, on the same critic and the same advantage weights.
+  actor_lr_decay: true
+  actor_lr_decay_steps: 10000
 
 sb3_coql/Bandit-v0:
   # The settings of the paper's bandit figure as `python -m sb3_coql.experiments.bandit_critic` runs them.
