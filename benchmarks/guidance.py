@@ -14,7 +14,8 @@ models with the same sampling seed and the same evaluation episodes, so settings
   hyperparameters, fewer gradient steps on the quick budget): success rate and return over evaluation episodes with
   ``deterministic=False`` (the stochastic energy-based selection of the paper). ``--env/--dataset`` picks another
   task, e.g. a MuJoCo dataset of ours (``--tasks env --env Hopper-v5 --dataset sb3coql/hopper/medium-replay-v0``;
-  the dataset must be in the local Minari storage).
+  the dataset must be in the local Minari storage); ``--chunk-size H`` (and ``--n-action-steps k``, default H // 2)
+  trains and evaluates chunked policies instead, costs then counted per chosen chunk.
 
 Cost per setting: the denoiser rows evaluated per chosen action and the Q~ rows (guidance gradients and pruning
 scores), counted by forward hooks during one single-observation ``predict``, and the milliseconds of that ``predict``,
@@ -30,6 +31,8 @@ running the command again skips the finished ones; ``--report-only`` trains noth
     python benchmarks/guidance.py
     # full budget: the zoo configs' steps, 5 seeds, more episodes and draws
     python benchmarks/guidance.py --full
+    # chunked navigation, the chunked table's budget (10k steps), 5 seeds
+    python benchmarks/guidance.py --tasks env --chunk-size 4 --env-steps 10000 --seeds 0 1 2 3 4
 """
 
 import argparse
@@ -347,9 +350,16 @@ def guidance_cosines(coql, data, n_points: int, seed: int) -> list[dict]:
 
 
 def train_env(
-    env_id: str, dataset: str, seed: int, steps: int | None, device: str, algos: tuple[str, ...] = ("coql", "idql")
+    env_id: str,
+    dataset: str,
+    seed: int,
+    steps: int | None,
+    device: str,
+    algos: tuple[str, ...] = ("coql", "idql"),
+    chunking: dict[str, int] | None = None,
 ) -> tuple[dict, dict]:
-    """CoQL and IDQL with their zoo-config hyperparameters for ``env_id`` (IDQL's actor decay spans the run)."""
+    """CoQL and IDQL with their zoo-config hyperparameters for ``env_id`` (the actors' lr decay spans the run),
+    chunked when ``chunking`` gives ``chunk_size`` H > 1 and ``n_action_steps`` k."""
     import gymnasium as gym
 
     import sb3_coql  # noqa: F401  (registers the envs and datasets)
@@ -365,6 +375,7 @@ def train_env(
         budget = steps or n_timesteps
         if "actor_lr_decay_steps" in hyperparameters:
             hyperparameters["actor_lr_decay_steps"] = budget
+        hyperparameters.update(chunking or {})
         start = time.perf_counter()
         model = ALGORITHMS[algo]("MlpPolicy", env, dataset=data, seed=seed, device=device, **hyperparameters)
         model.learn(budget)
@@ -412,7 +423,9 @@ def run_one(task: str, seed: int, budget: dict, args, path: Path) -> dict:
     else:
         # IDQL is trained only when one of the settings asks for it (--only may leave it out).
         algos = ("coql", "idql") if not args.only or any("IDQL (" in name for name in args.only) else ("coql",)
-        models, info = train_env(args.env, args.dataset, seed, budget["env_steps"], args.device, algos)
+        models, info = train_env(
+            args.env, args.dataset, seed, budget["env_steps"], args.device, algos, chunking_of(args)
+        )
         observation = np.asarray(models["data"].observations[0], np.float32)
     steps = sampling_steps(models["coql"])
     settings = settings_for(task, steps)
@@ -450,6 +463,7 @@ def run_one(task: str, seed: int, budget: dict, args, path: Path) -> dict:
         "budget": {key: budget[key] for key in budget if key != "seeds"},
         "inference_steps": steps,
         "pruning_step": max(steps // 2, 1),
+        "chunking": chunking_of(args) if task != "bandit" else {},
         **info,
         "evaluation_seconds": round(evaluation_seconds, 1),
         "results": results,
@@ -466,6 +480,13 @@ def run_one(task: str, seed: int, budget: dict, args, path: Path) -> dict:
     os.replace(partial, path)  # a killed run leaves no half JSON that would count as finished
     print(f"{task} seed {seed} done in {record['wall_seconds']:.0f} s", flush=True)
     return record
+
+
+def chunking_of(args) -> dict[str, int]:
+    """The env task's chunking arguments (none for single actions)."""
+    if args.chunk_size == 1:
+        return {}
+    return {"chunk_size": args.chunk_size, "n_action_steps": args.n_action_steps or max(1, args.chunk_size // 2)}
 
 
 BANDIT_ENV = "sb3_coql/Bandit-v0"
@@ -511,11 +532,13 @@ def aggregate(runs: list[dict]) -> list[dict]:
 
 def markdown_table(task: str, table: list[dict], runs: list[dict]) -> list[str]:
     bandit = task == "bandit"
+    # A chunked policy pays its sampling once per chosen chunk, every k actions.
+    unit = "chunk" if runs[0].get("chunking") else "action"
     head = (
-        "| setting | denoiser rows / action | Q~ rows / action | ms / predict | success, stochastic | "
+        f"| setting | denoiser rows / {unit} | Q~ rows / {unit} | ms / predict | success, stochastic | "
         "success, arg-max | success - unguided |"
         if bandit
-        else "| setting | denoiser rows / action | Q~ rows / action | ms / predict | success | return | "
+        else f"| setting | denoiser rows / {unit} | Q~ rows / {unit} | ms / predict | success | return | "
         "success - unguided | return - unguided |"
     )
     lines = [head, "|---|---:|---:|---:|---|---|---|" + ("" if bandit else "---|")]
@@ -644,6 +667,15 @@ def plot(tables: dict[str, list[dict]], cosines: list[dict] | None, titles: dict
     plt.close(fig)
 
 
+def chunking_text(chunking: dict[str, int]) -> str:
+    if not chunking:
+        return "single actions"
+    return (
+        f"action chunks of H = {chunking['chunk_size']} executed k = {chunking['n_action_steps']} at a time "
+        "(rows and ms per chosen chunk)"
+    )
+
+
 def write_all(
     runs_by_task: dict[str, list[dict]], args, budget: dict, budget_name: str, output: Path, figure: Path, wall: float
 ) -> None:
@@ -674,7 +706,9 @@ def write_all(
         else:
             protocol = (
                 f"CoQL {steps['coql']} and IDQL {steps.get('idql', MISSING)} gradient steps (zoo-config "
-                "hyperparameters, sb3_coql/zoo/configs/{coql,idql}.yml), single actions, T = "
+                "hyperparameters, sb3_coql/zoo/configs/{coql,idql}.yml), "
+                + chunking_text(first.get("chunking", {}))
+                + ", T = "
                 f"{first['inference_steps']} DDPM steps, pruning after p = {first['pruning_step']}. "
                 f"{first['budget']['n_eval_episodes']} evaluation episodes per setting and seed, "
                 f"`deterministic=False` (the stochastic energy-based selection of the paper; IDQL: its expectile "
@@ -684,7 +718,8 @@ def write_all(
             f"## {first['env']} ({first['dataset']})",
             "",
             protocol + f" Seeds {seeds}; cells: mean over seeds [95% interval over seeds: {interval}]; differences "
-            "are paired by seed. Rows per action are counted by forward hooks during one single-observation "
+            "are paired by seed. Rows per action (per chosen chunk when chunked) are counted by forward hooks during "
+            "one single-observation "
             "predict (Q~ rows: guidance gradients and pruning scores); ms: median of "
             f"{first['budget']['timing_rounds']} single-observation predicts per setting, all settings (CoQL's and "
             "IDQL's) side by side in one process in shuffled round-robin order, median over seeds. Mean training "
@@ -743,6 +778,8 @@ def main() -> None:
     parser.add_argument("--env-steps", type=int, default=None, help=f"quick: {QUICK['env_steps']}")
     parser.add_argument("--bandit-steps", type=int, default=None, help="default: bandit_critic's config")
     parser.add_argument("--n-eval-episodes", type=int, default=None, help=f"quick: {QUICK['n_eval_episodes']}")
+    parser.add_argument("--chunk-size", type=int, default=1, help="H of the env task's policies (1: single actions)")
+    parser.add_argument("--n-action-steps", type=int, default=None, help="k of chunked policies (default H // 2)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
     parser.add_argument("--output", default=None, help="report path without suffix (default: results/guidance)")
@@ -765,10 +802,14 @@ def main() -> None:
             budget[key] = getattr(args, key)
             budget_name = budget_name if key == "seeds" else "custom"
     default_env = args.env == NAVIGATION_ENV and args.dataset == NAVIGATION_DATASET
-    suffix = "" if default_env else "_" + args.dataset.replace("/", "_").lower()
+    chunking = chunking_of(args)
+    chunk_suffix = f"_H{chunking['chunk_size']}_k{chunking['n_action_steps']}" if chunking else ""
+    dataset_key = args.dataset.replace("/", "_").lower()
+    suffix = ("" if default_env else "_" + dataset_key) + chunk_suffix
     output = Path(args.output or RESULTS / f"guidance{suffix}")
     figure = Path(args.figure or REPO / "docs" / f"guidance{suffix}.png")
-    env_key = "navigation" if default_env else args.dataset.replace("/", "_").lower()
+    env_key = ("navigation" if default_env else dataset_key) + chunk_suffix
+    output.parent.mkdir(parents=True, exist_ok=True)
 
     def run_path(task: str, seed: int) -> Path:
         name = "bandit" if task == "bandit" else env_key
