@@ -775,6 +775,25 @@ def chunking_text(chunking: Sequence[tuple[int, int]]) -> str:
     return "(H, k) in " + ", ".join(f"({h}, {k})" for h, k in chunking) + " (H actions per chunk, k executed)"
 
 
+def decays_actor_lr(run: dict[str, Any]) -> bool:
+    """Whether a run's actor learning rate decayed (its recorded arguments; IQL, IDQL and BC decay by default)."""
+    arguments = run.get("hyperparameters", {})
+    return "actor_lr_decay_steps" in arguments and arguments.get("actor_lr_decay", True) is not False
+
+
+def decay_text(runs: Sequence[dict], variants: Sequence[Variant]) -> str:
+    """Which rows' actors decayed their learning rate over the run, read from the runs themselves."""
+    labels = [
+        v.label for v in variants
+        if any(decays_actor_lr(run) for run in runs if run["variant"] == v.key and run["chunk_size"] == v.chunk_size)
+    ]
+    if not labels:
+        return "no actor learning-rate decay"
+    if len(labels) == len(variants):
+        return "every actor's learning rate decays (cosine) over the run"
+    return "the actor's learning rate decays (cosine) over the run for " + ", ".join(labels) + " only"
+
+
 def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Variant], figure: Path) -> list[str]:
     budget, datasets = report["budget"], report["datasets"]
     cells, demos = report["cells"], report["demonstrations"]
@@ -783,7 +802,7 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
         f"# Navigation, {report['table']} table",
         "",
         f"{budget['name']} budget: {budget['steps']} gradient steps per run, zoo-config hyperparameters "
-        f"(`sb3_coql/zoo/configs/<algo>.yml`, the actor's learning-rate decay over the run), "
+        f"(`sb3_coql/zoo/configs/<algo>.yml`; {decay_text(runs, variants)}), "
         + chunking_text(chunking)
         + f"; seeds {list(budget['seeds'])}. Evaluation on `{ENV_ID}` (env seeded once at seed + 1000): the curve "
         f"every {budget['eval_freq']} steps on {budget['n_eval_episodes']} episodes (SB3's `EvalCallback`), the final "
