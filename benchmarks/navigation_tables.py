@@ -101,6 +101,8 @@ class Variant:
     :param arguments: constructor arguments over the zoo config's
     :param chunk_size: H, actions per chunk
     :param n_action_steps: k, actions executed before replanning
+    :param top_fraction: train on this share of the dataset's best episodes by return
+        (``sb3_coql.datasets.top_episodes``; filtered BC); None: every episode
     """
 
     label: str
@@ -108,11 +110,15 @@ class Variant:
     arguments: dict[str, Any] = field(default_factory=dict)
     chunk_size: int = 1
     n_action_steps: int = 1
+    top_fraction: float | None = None
 
     @property
     def key(self) -> str:
-        """What the run trains, whatever the table calls it: algorithm and arguments (``coql__use_...-False``)."""
+        """What the run trains, whatever the table calls it: algorithm, arguments and episode filter
+        (``coql__use_consistent_critic-False``, ``diffusion_bc__top-0.1``)."""
         parts = [self.algo, *(f"{name}-{value}" for name, value in sorted(self.arguments.items()))]
+        if self.top_fraction is not None:
+            parts.append(f"top-{self.top_fraction:g}")
         return "__".join(parts)
 
 
@@ -153,6 +159,11 @@ COQL = Variant("CoQL", "coql")
 COQL_NO_CONSISTENT_CRITIC = Variant("CoQL, no consistent critic", "coql", {"use_consistent_critic": False})
 # The softmax over Q the CoQL paper describes for its IDQL baseline (IDQL's own default draws by expectile weights).
 IDQL = Variant("IDQL", "idql", {"selection": "softmax"})
+# Behaviour cloning on the best episodes only ("%BC", Chen et al. 2021): the bar an offline RL method must clear.
+FILTERED_BC = (
+    Variant("Filtered BC, top 10%", "diffusion_bc", top_fraction=0.1),
+    Variant("Filtered BC, top 50%", "diffusion_bc", top_fraction=0.5),
+)
 SINGLE = (
     COQL,
     COQL_NO_CONSISTENT_CRITIC,
@@ -161,9 +172,10 @@ SINGLE = (
     IDQL,
     Variant("DiffusionBC", "diffusion_bc"),
     Variant("IQL", "iql"),
+    *FILTERED_BC,
 )
 # The paper's order and names (Tables 2-3).
-CHUNKED = (Variant("BC", "diffusion_bc"), IDQL, COQL_NO_CONSISTENT_CRITIC, COQL)
+CHUNKED = (Variant("BC", "diffusion_bc"), *FILTERED_BC, IDQL, COQL_NO_CONSISTENT_CRITIC, COQL)
 
 
 def sweep_n_action_steps(chunk_size: int) -> int:
@@ -215,8 +227,11 @@ def run_name(variant: Variant, dataset: str, seed: int, budget: str) -> str:
 
 def run_spec(variant: Variant, dataset: str, seed: int, budget: Budget) -> dict[str, Any]:
     """Everything that makes two runs the same run (a finished run is reused only if its spec is this one)."""
+    # The episode filter only where there is one, so the specs of the unfiltered runs are unchanged.
+    selection = {} if variant.top_fraction is None else {"top_fraction": variant.top_fraction}
     return {
         "algo": variant.algo,
+        **selection,
         "arguments": variant.arguments,
         "chunk_size": variant.chunk_size,
         "n_action_steps": variant.n_action_steps,
@@ -281,7 +296,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
     from sb3_coql import ALGORITHMS
     from sb3_coql.common.evaluation import evaluate_with_success
-    from sb3_coql.datasets import load_offline_data
+    from sb3_coql.datasets import load_offline_data, top_episodes
 
     th.set_num_threads(1)
     started_at, wall_start = utc_now(), time.perf_counter()
@@ -290,7 +305,9 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     arguments = run_arguments(spec)
     env = gym.make(ENV_ID)
     data = load_offline_data(spec["dataset"], env.observation_space, env.action_space)
-    model = algorithm("MlpPolicy", env, dataset=data, seed=seed, device=job["device"], **arguments)
+    # Filtered BC trains on the best episodes; the demonstrations row stays the whole dataset.
+    training_data = data if spec.get("top_fraction") is None else top_episodes(data, spec["top_fraction"])
+    model = algorithm("MlpPolicy", env, dataset=training_data, seed=seed, device=job["device"], **arguments)
 
     eval_env = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID))])
     eval_env.seed(seed + 1000)
@@ -346,6 +363,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         "final": final,
         "best_during_training": best_evaluation(curve),
         "demonstrations": demonstration_summary(data),
+        **({} if training_data is data else {"trained_on": demonstration_summary(training_data)}),
         "started": started_at,
         "finished": utc_now(),
         # A table's runs may come from several invocations (it resumes), so each records the code it ran.

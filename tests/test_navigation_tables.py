@@ -130,3 +130,16 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert report["runs_finished"] == "4 of 8" and report["runs_trained_this_invocation"] == 0
     assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
     assert figure.stat().st_size > 0
+
+
+def test_filtered_bc_rows_train_on_the_best_episodes_and_leave_other_specs_unchanged():
+    top10, top50 = tables.FILTERED_BC
+    assert top10.top_fraction == 0.1 and top50.top_fraction == 0.5
+    for table in ("single", "chunked"):
+        assert {v.key for v in tables.table_variants(table)} >= {top10.key, top50.key}
+    spec = tables.run_spec(top10, DATASET, 0, BUDGET)
+    assert spec["top_fraction"] == 0.1 and spec["algo"] == "diffusion_bc"
+    # The unfiltered BC row keeps the spec its finished runs were saved with (no filter key at all).
+    bc = next(v for v in tables.table_variants("single") if v.label == "DiffusionBC")
+    assert "top_fraction" not in tables.run_spec(bc, DATASET, 0, BUDGET)
+    assert len({top10.key, top50.key, bc.key}) == 3
