@@ -108,7 +108,8 @@ def test_intervals_contain_the_mean_and_probability_of_improvement_orders_seeds(
 
 def test_report_only_tables_from_the_runs_present(tmp_path):
     runs_dir, output, figure = tmp_path / "runs", tmp_path / "chunked", tmp_path / "figure.png"
-    _, idql, _, coql = tables.table_variants("chunked")
+    variants = {variant.label: variant for variant in tables.table_variants("chunked")}
+    idql, coql = variants["IDQL"], variants["CoQL"]
     for seed, (success, mean_return) in enumerate([(1.0, -26.0), (0.8, -40.0)]):
         write_run(runs_dir, finished_run(coql, seed, success, mean_return))
         write_run(runs_dir, finished_run(idql, seed, 0.5, -70.0))
@@ -127,7 +128,7 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert "| CoQL | 0.90 [0.80, 1.00] (2) |" in text
     assert "| nav-noisy | H = 4, k = 2 | success rate | 0.90 [0.80, 1.00] (2) | 0.50 [0.50, 0.50] (2) | 1.00" in text
     report = json.loads(output.with_suffix(".json").read_text())
-    assert report["runs_finished"] == "4 of 8" and report["runs_trained_this_invocation"] == 0
+    assert report["runs_finished"] == f"4 of {2 * len(variants)}" and report["runs_trained_this_invocation"] == 0
     assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
     assert figure.stat().st_size > 0
 
