@@ -4,15 +4,16 @@ In the chunked navigation table (H = 4, k = 2, quick budget) CoQL and its no-con
 success on nav-slow at some evaluation and 0.0 at the next, and end at 0.0-0.8, while IDQL and BC, trained on the
 same critic settings and data, climb to 1.0 and stay there. Two differences are candidates:
 
-- the actor's learning rate: IDQL and BC decay it (cosine, over the run), CoQL keeps the zoo config's 1e-3;
+- the actor's learning rate: IDQL and BC decay it (cosine, over the run), CoQL kept the zoo config's 1e-3;
 - the advantage weights exp(alpha (Q~ - V)) clipped at 100: if a few windows carry most of a batch's weight, each
   update is an update on those few windows, at full learning rate.
 
 Every run trains one variant and, at each evaluation of its curve (SB3's ``EvalCallback``, the navigation tables'
 protocol), scores one fixed batch of 4096 windows: the weights exactly as ``CoQL._train_actor`` computes them (same
 reverse step, same Q~, a fixed generator) with their mean, max, share clipped and effective sample size
-(sum w)^2 / (n sum w^2), the share of the batch's weight carried by its top 1 % windows, and the spread of the
-data's own advantages Q(s, a) - V(s).
+(sum w)^2 / (n sum w^2), the share of the batch's weight carried by its top 1 % windows, the spread of the
+data's own advantages Q(s, a) - V(s), and per noise level t the weights and their correlation with the data's
+advantage (how much a window's weight says about the window's own action).
 
     python benchmarks/navigation_coql_stability.py                      # the variants below, seeds 2 and 3
     python benchmarks/navigation_coql_stability.py --report-only
@@ -37,10 +38,12 @@ from sb3_coql.files import atomic_write_text
 DATASET = "navigation/slow-v1"
 SEEDS = (2, 3)
 CHUNKING = {"chunk_size": 4, "n_action_steps": 2}
+# The zoo config's CoQL decays the actor's learning rate (since this probe); the constant-rate rows are the config
+# the chunked table first ran with.
 VARIANTS = (
-    Variant("CoQL", "coql", **CHUNKING),
     Variant("CoQL, actor lr cosine decay", "coql", {"actor_lr_decay": True}, **CHUNKING),
-    Variant("CoQL, alpha = 1", "coql", {"temperature": 1.0}, **CHUNKING),
+    Variant("CoQL, constant actor lr", "coql", {"actor_lr_decay": False}, **CHUNKING),
+    Variant("CoQL, constant actor lr, alpha = 1", "coql", {"actor_lr_decay": False, "temperature": 1.0}, **CHUNKING),
 )
 PROBE_BATCH = 4096
 OUTPUT = NAVIGATION_RESULTS / "coql_stability"
@@ -66,6 +69,22 @@ def weight_statistics(model, batch) -> dict[str, float]:
         data_advantage = (policy.q_value(features, batch.actions) - value).squeeze(-1)
     w = weights.cpu().numpy().astype(np.float64)
     top = np.sort(w)[::-1][: max(1, len(w) // 100)]
+    # How much the weight of a window says about the window's own action: the log-weight's correlation with the
+    # data's advantage, per noise level t (the weight scores the policy's denoised a_{t-1}, not the data's a_0).
+    log_weight = np.log(w)
+    advantage = data_advantage.cpu().numpy().astype(np.float64)
+    steps = t.cpu().numpy()
+    per_step = {}
+    for step in np.unique(steps):
+        rows = steps == step
+        spread = log_weight[rows].std() > 0 and advantage[rows].std() > 0
+        per_step[int(step)] = {
+            "weight_mean": float(w[rows].mean()),
+            "clipped_share": float(np.mean(w[rows] >= model.max_weight * (1 - 1e-6))),
+            "correlation_with_data_advantage": (
+                float(np.corrcoef(log_weight[rows], advantage[rows])[0, 1]) if spread else float("nan")
+            ),
+        }
     return {
         "weight_mean": float(w.mean()),
         "weight_max": float(w.max()),
@@ -74,6 +93,7 @@ def weight_statistics(model, batch) -> dict[str, float]:
         "top1pct_weight_share": float(top.sum() / w.sum()),
         "data_advantage_std": float(data_advantage.std().item()),
         "data_advantage_max": float(data_advantage.max().item()),
+        "per_step": per_step,
     }
 
 
@@ -123,6 +143,20 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
                 f"{probe['weight_mean']:.2f} | {probe['clipped_share']:.3f} | {probe['effective_sample_share']:.2f} | "
                 f"{probe['top1pct_weight_share']:.2f} | {probe['data_advantage_std']:.2f} |"
             )
+        last = run["probes"][-1].get("per_step")
+        if last:
+            lines += [
+                "",
+                f"At step {run['probes'][-1]['gradient_steps']}, per noise level t of the weighted loss:",
+                "",
+                "| t | mean w | clipped | corr(log w, data's Q - V) |",
+                "|---|---|---|---|",
+                *(
+                    f"| {step} | {row['weight_mean']:.2f} | {row['clipped_share']:.3f} | "
+                    f"{row['correlation_with_data_advantage']:.2f} |"
+                    for step, row in sorted(last.items(), key=lambda item: int(item[0]))
+                ),
+            ]
         lines.append("")
     return lines
 
