@@ -31,7 +31,18 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from navigation_tables import NAVIGATION_RESULTS, QUICK, Variant, run_name, run_spec, train_and_evaluate
+from navigation_tables import (
+    COQL,
+    DATASETS,
+    NAVIGATION_RESULTS,
+    QUICK,
+    Variant,
+    interval_estimate,
+    run_name,
+    run_spec,
+    short_name,
+    train_and_evaluate,
+)
 from results_io import run_metadata, write_report
 from sb3_coql.files import atomic_write_text
 
@@ -44,6 +55,12 @@ VARIANTS = (
     Variant("CoQL, actor lr cosine decay", "coql", {"actor_lr_decay": True}, **CHUNKING),
     Variant("CoQL, constant actor lr", "coql", {"actor_lr_decay": False}, **CHUNKING),
     Variant("CoQL, constant actor lr, alpha = 1", "coql", {"actor_lr_decay": False, "temperature": 1.0}, **CHUNKING),
+    Variant(
+        "CoQL, actor lr cosine decay, value prior",
+        "coql",
+        {"actor_lr_decay": True, "policy_kwargs": {"consistent_critic_prior": "value"}},
+        **CHUNKING,
+    ),
 )
 PROBE_BATCH = 4096
 OUTPUT = NAVIGATION_RESULTS / "coql_stability"
@@ -116,21 +133,55 @@ def probe_factory():
     return probe
 
 
-def report(runs: Sequence[dict[str, Any]]) -> list[str]:
+# The chunked table's own CoQL runs (the zoo config: actor lr decay, "zero" prior), the reference of the summary.
+CHUNKED_RUNS = NAVIGATION_RESULTS / "chunked" / "runs"
+
+
+def interval_text(values: Sequence[float], fmt: str) -> str:
+    mean, lower, upper = interval_estimate(values)
+    spread = "" if lower is None else f" [{lower:{fmt}}, {upper:{fmt}}]"
+    return f"{mean:{fmt}}{spread} ({len(values)})"
+
+
+def summary(runs: Sequence[dict[str, Any]]) -> list[str]:
+    """Final success and return (stochastic selection) per variant and dataset, mean [95% interval] (seeds)."""
+    datasets = [d for d in DATASETS if any(run["dataset"] == d for run in runs)]
+    labels = list(dict.fromkeys(run["configuration"] for run in runs))
+    lines = ["| variant | " + " | ".join(short_name(d) for d in datasets) + " |", "|---" * (len(datasets) + 1) + "|"]
+    for label in labels:
+        cells = []
+        for dataset in datasets:
+            cell = [r for r in runs if r["configuration"] == label and r["dataset"] == dataset]
+            cells.append(
+                "\u2013" if not cell else
+                interval_text([r["final"]["stochastic"]["success_rate"] for r in cell], ".2f") + " / "
+                + interval_text([r["final"]["stochastic"]["mean_return"] for r in cell], ".1f")
+            )
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def report(runs: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]] = ()) -> list[str]:
     """Per variant and seed: the curve's success and, beside it, the weights' statistics at each evaluation."""
     lines = [
-        "# CoQL on nav-slow: stability against the advantage weights",
+        "# CoQL on navigation: stability against the advantage weights",
         "",
-        f"Dataset {DATASET}, H = 4, k = 2, the navigation tables' quick protocol (10k gradient steps, 10 episodes per",
+        "Chunks of H = 4, k = 2, the navigation tables' quick protocol (10k gradient steps, 10 episodes per",
         "evaluation, stochastic selection); at each evaluation the advantage weights of one fixed batch of",
         f"{PROBE_BATCH} windows. ESS: effective sample share (sum w)^2 / (n sum w^2); top 1 %: share of the batch's",
         "weight on its 1 % heaviest windows. Written by `benchmarks/navigation_coql_stability.py`.",
+        "",
+        "**Final success / return, stochastic selection** (mean [95% stratified-bootstrap interval] (seeds); "
+        "\"CoQL (chunked table)\" is that table's CoQL, the zoo config, trained by the same function):",
+        "",
+        *summary([*runs, *({**run, "configuration": "CoQL (chunked table)"} for run in reference)]),
         "",
     ]
     for run in runs:
         final = run["final"]["stochastic"]
         lines += [
-            f"## {run['configuration']}, seed {run['seed']}: final success {final['success_rate']:.2f}, "
+            f"## {run['configuration']}, {short_name(run['dataset'])}, seed {run['seed']}: final success "
+            f"{final['success_rate']:.2f}, "
             f"return {final['mean_return']:.1f}",
             "",
             "| step | success | return | mean w | clipped | ESS | top 1 % | std(Q - V) data |",
@@ -165,28 +216,34 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--only", nargs="+", default=None, help="variant labels to run")
+    parser.add_argument("--datasets", nargs="+", default=[DATASET], help=f"default {DATASET}")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     runs_dir = OUTPUT / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     variants = [v for v in VARIANTS if args.only is None or v.label in args.only]
     for seed in args.seeds:
-        for variant in variants:
-            path = runs_dir / run_name(variant, DATASET, seed, QUICK.name)
-            if path.exists() or args.report_only:
-                continue
-            probe = probe_factory()
-            job = {
-                "spec": run_spec(variant, DATASET, seed, QUICK), "label": variant.label, "key": variant.key,
-                "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,
-            }
-            record = train_and_evaluate(job)
-            record["probes"] = probe.records
-            atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+        for dataset in args.datasets:
+            for variant in variants:
+                path = runs_dir / run_name(variant, dataset, seed, QUICK.name)
+                if path.exists() or args.report_only:
+                    continue
+                probe = probe_factory()
+                job = {
+                    "spec": run_spec(variant, dataset, seed, QUICK), "label": variant.label, "key": variant.key,
+                    "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,
+                }
+                record = train_and_evaluate(job)
+                record["probes"] = probe.records
+                atomic_write_text(path, json.dumps(record, indent=2) + "\n")
     runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     order = {v.label: i for i, v in enumerate(VARIANTS)}
-    runs.sort(key=lambda run: (order.get(run["configuration"], 99), run["seed"]))
-    write_report({**run_metadata("navigation_coql_stability"), "runs": runs}, OUTPUT, report(runs))
+    runs.sort(key=lambda run: (order.get(run["configuration"], 99), DATASETS.index(run["dataset"]), run["seed"]))
+    chunked = [json.loads(path.read_text()) for path in sorted(CHUNKED_RUNS.glob(f"{COQL.key}__navigation_*H4_k2*"))]
+    reference = [run for run in chunked if run["variant"] == COQL.key]
+    write_report(
+        {**run_metadata("navigation_coql_stability"), "runs": runs}, OUTPUT, report(runs, reference), echo=False
+    )
 
 
 if __name__ == "__main__":

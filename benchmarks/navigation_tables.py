@@ -116,10 +116,17 @@ class Variant:
     def key(self) -> str:
         """What the run trains, whatever the table calls it: algorithm, arguments and episode filter
         (``coql__use_consistent_critic-False``, ``diffusion_bc__top-0.1``)."""
-        parts = [self.algo, *(f"{name}-{value}" for name, value in sorted(self.arguments.items()))]
+        parts = [self.algo, *(f"{name}-{key_text(value)}" for name, value in sorted(self.arguments.items()))]
         if self.top_fraction is not None:
             parts.append(f"top-{self.top_fraction:g}")
         return "__".join(parts)
+
+
+def key_text(value: Any) -> str:
+    """An argument's value in a file name: dicts (``policy_kwargs``) as ``name-value`` pairs, sorted."""
+    if isinstance(value, dict):
+        return "-".join(f"{name}-{key_text(inner)}" for name, inner in sorted(value.items()))
+    return str(value)
 
 
 @dataclass(frozen=True)

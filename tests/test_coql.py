@@ -22,6 +22,38 @@ def test_consistent_critic_is_q_at_step_zero(good_bad_env, good_bad_dataset):
     assert not th.allclose(q_tilde_noisy, q_value), "at t > 0 the learned residual F must contribute"
 
 
+def test_the_value_prior_starts_q_tilde_at_v_where_the_noise_hides_the_action(
+    good_bad_env, good_bad_dataset, tmp_path
+):
+    """With F silent, "value" gives Q at t = 0 and c_skip Q + (1 - c_skip) V above: at the noisiest step Q~ - V is
+    a small share of Q - V, so the untrained F cannot clip the advantage weights as "zero" (Q~ ~ 0) does."""
+    model = make_model(CoQL, good_bad_env, good_bad_dataset, policy_kwargs={"consistent_critic_prior": "value"})
+    model.learn(20)
+    policy = model.policy
+    last_layer = [module for module in policy.consistent_critic.residual if isinstance(module, th.nn.Linear)][-1]
+    with th.no_grad():
+        last_layer.weight.zero_()
+        last_layer.bias.zero_()
+        # V far from 0, as returns of -1 per step make it.
+        value_bias = [m for m in policy.value_net.modules() if isinstance(m, th.nn.Linear)][-1].bias
+        value_bias.sub_(50.0)
+    features = policy.observation_features(th.rand(32, 2) * 2 - 1)
+    actions = th.rand(32, 2) * 2 - 1
+    top = policy.schedule.n_diffusion_steps
+    with th.no_grad():
+        q_value, value = policy.q_value(features, actions), policy.value_net(features)
+        th.testing.assert_close(policy.consistent_q_value(features, actions, th.zeros(32, dtype=th.long)), q_value)
+        c_skip, _ = policy.consistent_critic.boundary_coefficients(policy.schedule.noise_levels[top])
+        noisy = policy.consistent_q_value(features, actions, th.full((32,), top))
+        th.testing.assert_close(noisy, c_skip * q_value + (1 - c_skip) * value)
+        assert (noisy - value).abs().max() < 10.0 <= (0 - value).abs().min()
+    model.save(tmp_path / "coql")
+    reloaded = CoQL.load(tmp_path / "coql")
+    assert reloaded.policy.consistent_critic_prior == "value"
+    with pytest.raises(ValueError, match="Unknown consistent_critic_prior 'mean'"):
+        make_model(CoQL, good_bad_env, good_bad_dataset, policy_kwargs={"consistent_critic_prior": "mean"})
+
+
 @pytest.mark.parametrize("use_consistent_critic", [True, False])
 def test_one_update_evaluates_the_denoiser_once_for_any_T(good_bad_env, good_bad_dataset, use_consistent_critic):
     calls = {}

@@ -2,7 +2,7 @@
 
 import copy
 import math
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch as th
 from stable_baselines3.common.torch_layers import create_mlp
@@ -15,6 +15,8 @@ from sb3_coql.common.policies import DiffusionPolicy
 # Consistency models (Song et al. 2023) scale c_skip / c_out by the data's standard deviation; actions live in [-1, 1].
 ACTION_SIGMA_DATA = 0.5
 
+ConsistentCriticPrior = Literal["zero", "value"]
+
 
 class ConsistentCritic(nn.Module):
     """
@@ -22,6 +24,10 @@ class ConsistentCritic(nn.Module):
 
     The time variable is the noise level sigma_t of the DDPM step (sigma_0 = 0), so c_skip(0) = 1 and
     c_out(0) = 0: at t = 0 the consistent critic is exactly the original critic Q.
+
+    With a prior (``value`` passed to ``forward``), Q~ = c_skip Q(s, a_t) + (1 - c_skip) V(s) + c_out F: the same
+    Eq. 9 with F offset by (1 - c_skip) V / c_out, so that before F has learned anything Q~ moves from Q at t = 0 to
+    V(s), the value of the state when its action is unknown, as the noise grows, instead of to c_out F ~ 0.
 
     :param features_dim: size of the observation features
     :param action_dim: size of the (flattened) action or action chunk
@@ -51,15 +57,23 @@ class ConsistentCritic(nn.Module):
         return ACTION_SIGMA_DATA**2 / norm, noise_level * ACTION_SIGMA_DATA / norm.sqrt()
 
     def forward(
-        self, features: th.Tensor, noisy_action: th.Tensor, t: th.Tensor, noise_level: th.Tensor, q_value: th.Tensor
+        self,
+        features: th.Tensor,
+        noisy_action: th.Tensor,
+        t: th.Tensor,
+        noise_level: th.Tensor,
+        q_value: th.Tensor,
+        value: th.Tensor | None = None,
     ) -> th.Tensor:
         """
         :param q_value: Q(s, a_t) from the original critic, shape (batch, 1); it is not trained by this module
         :param noise_level: sigma_t of each sample, shape (batch,)
+        :param value: V(s), shape (batch, 1), the prior Q~ tends to as the noise grows (None: 0, Eq. 9 as printed)
         """
         c_skip, c_out = self.boundary_coefficients(noise_level.unsqueeze(-1))
         residual = self.residual(th.cat([features, noisy_action, self.time_embedding(t)], dim=-1))
-        return c_skip * q_value + c_out * residual
+        prior = 0.0 if value is None else (1 - c_skip) * value
+        return c_skip * q_value + prior + c_out * residual
 
 
 class CoQLPolicy(DiffusionPolicy):
@@ -82,6 +96,10 @@ class CoQLPolicy(DiffusionPolicy):
     :param use_consistent_critic: build the consistent critic; ``False`` is the paper's "No Consistent Critic"
         ablation, which scores noisy actions with Q itself
     :param consistent_critic_net_arch: hidden layers of F in Q~ = c_skip Q + c_out F (default: ``critic_net_arch``)
+    :param consistent_critic_prior: what Q~ tends to as the noise grows before F has learned a correction: ``"zero"``
+        (Eq. 9 as printed, c_skip Q + c_out F) or ``"value"`` (c_skip Q + (1 - c_skip) V(s) + c_out F, see
+        :class:`ConsistentCritic`); with returns far from 0 "zero" starts Q~ - V at about -V at high noise, which
+        clips the advantage weights of the noisiest steps at ``max_weight``
     :param guidance_scale: lambda of value-guided denoising; 0 (default) samples the policy itself
     :param prune_keep_fraction: share of the N candidates kept after ``prune_after_steps``; 1 (default) keeps all
     :param prune_after_steps: reverse steps every candidate takes before pruning (default: half of
@@ -94,6 +112,7 @@ class CoQLPolicy(DiffusionPolicy):
         *args: Any,
         use_consistent_critic: bool = True,
         consistent_critic_net_arch: list[int] | None = None,
+        consistent_critic_prior: ConsistentCriticPrior = "zero",
         guidance_scale: float = 0.0,
         prune_keep_fraction: float = 1.0,
         prune_after_steps: int | None = None,
@@ -101,10 +120,16 @@ class CoQLPolicy(DiffusionPolicy):
     ):
         if guidance_scale < 0:
             raise ValueError(f"guidance_scale must be >= 0 (0: no guidance), got {guidance_scale}")
+        if consistent_critic_prior not in get_args(ConsistentCriticPrior):
+            raise ValueError(
+                f"Unknown consistent_critic_prior {consistent_critic_prior!r}: choose one of "
+                f"{list(get_args(ConsistentCriticPrior))}"
+            )
         if not 0.0 < prune_keep_fraction <= 1.0:
             raise ValueError(f"prune_keep_fraction must lie in (0, 1] (1: no pruning), got {prune_keep_fraction}")
         self.use_consistent_critic = use_consistent_critic
         self.consistent_critic_net_arch = consistent_critic_net_arch
+        self.consistent_critic_prior = consistent_critic_prior
         self.guidance_scale = guidance_scale
         self.prune_keep_fraction = prune_keep_fraction
         self.prune_after_steps = prune_after_steps
@@ -133,6 +158,7 @@ class CoQLPolicy(DiffusionPolicy):
         data.update(
             use_consistent_critic=self.use_consistent_critic,
             consistent_critic_net_arch=self.consistent_critic_net_arch,
+            consistent_critic_prior=self.consistent_critic_prior,
             guidance_scale=self.guidance_scale,
             prune_keep_fraction=self.prune_keep_fraction,
             prune_after_steps=self.prune_after_steps,
@@ -152,7 +178,14 @@ class CoQLPolicy(DiffusionPolicy):
         if not self.use_consistent_critic:
             return q_value
         network = self.consistent_critic_target if target else self.consistent_critic
-        return network(features, noisy_actions, t, self.schedule.noise_levels[t], q_value)
+        return network(features, noisy_actions, t, self.schedule.noise_levels[t], q_value, self._prior(features))
+
+    def _prior(self, features: th.Tensor) -> th.Tensor | None:
+        """V(s) for the "value" prior of Q~ (no gradient: Q~'s loss never trains V), None for "zero"."""
+        if self.consistent_critic_prior == "zero":
+            return None
+        with th.no_grad():
+            return self.value_net(features)
 
     def value_guidance(self, features: th.Tensor) -> Guidance | None:
         """lambda grad_a Q~(s, a_t, t) for the sampler (None without guidance), computed with gradients in any mode."""
@@ -166,7 +199,7 @@ class CoQLPolicy(DiffusionPolicy):
                 value = self.q_value(features, actions)
                 if self.use_consistent_critic:
                     noise_level = self.schedule.noise_levels[t]
-                    value = self.consistent_critic(features, actions, t, noise_level, value)
+                    value = self.consistent_critic(features, actions, t, noise_level, value, self._prior(features))
                 (gradient,) = th.autograd.grad(value.sum(), actions)
             return self.guidance_scale * gradient
 
