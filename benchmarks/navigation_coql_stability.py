@@ -133,8 +133,14 @@ def probe_factory():
     return probe
 
 
-# The chunked table's own CoQL runs (the zoo config: actor lr decay, "zero" prior), the reference of the summary.
-CHUNKED_RUNS = NAVIGATION_RESULTS / "chunked" / "runs"
+# The chunked table's own CoQL runs, the references of the summary: today's (the zoo config: actor lr decay, "zero"
+# prior) and those it ran first, at a constant actor lr (archived beside them).
+CHUNKED_REFERENCES = {
+    "CoQL (chunked table: lr decay, zero prior)": NAVIGATION_RESULTS / "chunked" / "runs",
+    "CoQL (chunked table before: constant lr, zero prior)": (
+        NAVIGATION_RESULTS / "chunked" / "runs_without_actor_lr_decay"
+    ),
+}
 
 
 def interval_text(values: Sequence[float], fmt: str) -> str:
@@ -161,7 +167,7 @@ def summary(runs: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def report(runs: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]] = ()) -> list[str]:
+def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] = ()) -> list[str]:
     """Per variant and seed: the curve's success and, beside it, the weights' statistics at each evaluation."""
     lines = [
         "# CoQL on navigation: stability against the advantage weights",
@@ -171,10 +177,10 @@ def report(runs: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]] =
         f"{PROBE_BATCH} windows. ESS: effective sample share (sum w)^2 / (n sum w^2); top 1 %: share of the batch's",
         "weight on its 1 % heaviest windows. Written by `benchmarks/navigation_coql_stability.py`.",
         "",
-        "**Final success / return, stochastic selection** (mean [95% stratified-bootstrap interval] (seeds); "
-        "\"CoQL (chunked table)\" is that table's CoQL, the zoo config, trained by the same function):",
+        "**Final success / return, stochastic selection** (mean [95% stratified-bootstrap interval] (seeds); the "
+        "\"chunked table\" rows are that table's CoQL runs, trained by the same function without the probe):",
         "",
-        *summary([*runs, *({**run, "configuration": "CoQL (chunked table)"} for run in reference)]),
+        *summary([*references, *runs]),
         "",
     ]
     for run in runs:
@@ -239,10 +245,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     order = {v.label: i for i, v in enumerate(VARIANTS)}
     runs.sort(key=lambda run: (order.get(run["configuration"], 99), DATASETS.index(run["dataset"]), run["seed"]))
-    chunked = [json.loads(path.read_text()) for path in sorted(CHUNKED_RUNS.glob(f"{COQL.key}__navigation_*H4_k2*"))]
-    reference = [run for run in chunked if run["variant"] == COQL.key]
+    references = [
+        {**run, "configuration": label}
+        for label, folder in CHUNKED_REFERENCES.items()
+        for run in (json.loads(path.read_text()) for path in sorted(folder.glob(f"{COQL.key}__navigation_*H4_k2*")))
+        if run["variant"] == COQL.key
+    ]
     write_report(
-        {**run_metadata("navigation_coql_stability"), "runs": runs}, OUTPUT, report(runs, reference), echo=False
+        {**run_metadata("navigation_coql_stability"), "runs": runs}, OUTPUT, report(runs, references), echo=False
     )
 
 
