@@ -88,7 +88,7 @@ def weight_statistics(model, batch) -> dict[str, float]:
     top = np.sort(w)[::-1][: max(1, len(w) // 100)]
     # How much the weight of a window says about the window's own action: the log-weight's correlation with the
     # data's advantage, per noise level t (the weight scores the policy's denoised a_{t-1}, not the data's a_0).
-    log_weight = np.log(w)
+    log_weight = np.log(np.maximum(w, 1e-30))  # float32 weights underflow to 0 far below V
     advantage = data_advantage.cpu().numpy().astype(np.float64)
     steps = t.cpu().numpy()
     per_step = {}
