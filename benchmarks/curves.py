@@ -1,6 +1,7 @@
 """The learning-curve callback every benchmark evaluates with: SB3's ``EvalCallback`` under the paper's protocol."""
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
@@ -17,14 +18,24 @@ class CurveCallback(EvalCallback):
     :param eval_freq: evaluate every this many calls (gradient steps offline, env steps online)
     :param log_path: folder of ``evaluations.npz``
     :param evaluate_at_start: evaluate once before the first step too (the starting point of a fine-tuning curve)
+    :param on_evaluation: called after every evaluation (a diagnosis's extra measurement on ``self.model``)
     """
 
-    def __init__(self, eval_env, n_eval_episodes: int, eval_freq: int, log_path: str, evaluate_at_start: bool = False):
+    def __init__(
+        self,
+        eval_env,
+        n_eval_episodes: int,
+        eval_freq: int,
+        log_path: str,
+        evaluate_at_start: bool = False,
+        on_evaluation: Callable[[], None] | None = None,
+    ):
         super().__init__(
             eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path,
             deterministic=False, verbose=0, warn=False,
         )
         self.evaluate_at_start = evaluate_at_start
+        self.on_evaluation = on_evaluation
         self.eval_seconds = 0.0
 
     def _on_training_start(self) -> None:
@@ -42,7 +53,9 @@ class CurveCallback(EvalCallback):
         return continue_training
 
     def _on_evaluation(self) -> None:
-        """Called after every evaluation (subclasses record more, e.g. critic probes)."""
+        """Called after every evaluation: ``on_evaluation`` (subclasses record more, e.g. critic probes)."""
+        if self.on_evaluation is not None:
+            self.on_evaluation()
 
     def curve(self, step_key: str = "gradient_steps") -> dict[str, list]:
         """Per evaluation: its step (under ``step_key``), success rate (NaN for an env that never reports

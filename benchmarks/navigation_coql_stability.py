@@ -67,10 +67,9 @@ OUTPUT = NAVIGATION_RESULTS / "coql_stability"
 
 
 def weight_statistics(model, batch) -> dict[str, float]:
-    """The advantage weights of ``CoQL._train_actor`` on ``batch`` (fixed generator), and the data's advantages."""
+    """The advantage weights of ``CoQL._train_actor`` on ``batch`` (its own ``denoising_weights``, a fixed
+    generator), and the data's advantages."""
     import torch as th
-
-    from sb3_coql.common.losses import advantage_weights
 
     policy = model.policy
     generator = th.Generator(device=model.device).manual_seed(0)
@@ -78,12 +77,8 @@ def weight_statistics(model, batch) -> dict[str, float]:
         features = batch.features
         t, _, noisy, predicted_noise = policy.noised_prediction(features, batch.actions, generator)
         noise = th.randn(noisy.shape, device=noisy.device, generator=generator)
-        less_noisy = policy.schedule.reverse_step(noisy, t, predicted_noise, noise)
-        value = model.value_net(features)
-        weights = advantage_weights(
-            policy.consistent_q_value(features, less_noisy, t - 1), value, model.temperature, model.max_weight
-        ).squeeze(-1)
-        data_advantage = (policy.q_value(features, batch.actions) - value).squeeze(-1)
+        weights = model.denoising_weights(features, t, noisy, predicted_noise, noise).squeeze(-1)
+        data_advantage = (policy.q_value(features, batch.actions) - model.value_net(features)).squeeze(-1)
     w = weights.cpu().numpy().astype(np.float64)
     top = np.sort(w)[::-1][: max(1, len(w) // 100)]
     # How much the weight of a window says about the window's own action: the log-weight's correlation with the
@@ -114,23 +109,20 @@ def weight_statistics(model, batch) -> dict[str, float]:
     }
 
 
-def fixed_batch(model):
-    """The same windows at every evaluation, drawn with their own generator (the training RNG is left alone)."""
-    import torch as th
+class WeightProbe:
+    """A ``train_and_evaluate`` probe: weight statistics on one fixed batch of windows at every evaluation, drawn
+    once with its own generator (the training RNG is left alone)."""
 
-    return model._sample_window_batch(PROBE_BATCH, th.Generator(device=model.device).manual_seed(12345))
+    def __init__(self) -> None:
+        self.batch = None
+        self.records: list[dict[str, Any]] = []
 
+    def __call__(self, model) -> None:
+        import torch as th
 
-def probe_factory():
-    """A ``train_and_evaluate`` probe: weight statistics on one fixed batch at every evaluation."""
-
-    def probe(model) -> None:
-        if not hasattr(probe, "batch"):
-            probe.batch = fixed_batch(model)
-        probe.records.append({"gradient_steps": int(model.num_timesteps), **weight_statistics(model, probe.batch)})
-
-    probe.records = []
-    return probe
+        if self.batch is None:
+            self.batch = model._sample_window_batch(PROBE_BATCH, th.Generator(device=model.device).manual_seed(12345))
+        self.records.append({"gradient_steps": int(model.num_timesteps), **weight_statistics(model, self.batch)})
 
 
 # The chunked table's own CoQL runs, the references of the summary: today's (the zoo config: actor lr decay, "zero"
@@ -234,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 path = runs_dir / run_name(variant, dataset, seed, QUICK.name)
                 if path.exists() or args.report_only:
                     continue
-                probe = probe_factory()
+                probe = WeightProbe()
                 job = {
                     "spec": run_spec(variant, dataset, seed, QUICK), "label": variant.label, "key": variant.key,
                     "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,

@@ -319,12 +319,12 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     eval_env = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID))])
     eval_env.seed(seed + 1000)
     with tempfile.TemporaryDirectory(prefix="navigation_eval_") as log_dir:
+        # A diagnosis's extra measurement at every evaluation (benchmarks/navigation_coql_stability.py).
+        probe = job.get("probe")
         callback = CurveCallback(
-            eval_env, spec["n_eval_episodes"], spec["eval_freq"], os.path.join(log_dir, "evaluations")
+            eval_env, spec["n_eval_episodes"], spec["eval_freq"], os.path.join(log_dir, "evaluations"),
+            on_evaluation=None if probe is None else lambda: probe(model),
         )
-        if job.get("probe") is not None:
-            # A diagnosis's extra measurement at every evaluation (benchmarks/navigation_coql_stability.py).
-            callback._on_evaluation = lambda: job["probe"](model)
         start = time.perf_counter()
         model.learn(steps, callback=callback)
         learn_seconds = time.perf_counter() - start
@@ -466,14 +466,14 @@ def plan_runs(
 
 def stale_arguments(run: dict[str, Any], spec: dict[str, Any]) -> str:
     """What differs between the arguments ``run`` was trained with and those its spec resolves to today."""
-    found, wanted = run.get("hyperparameters", {}), recorded_arguments(run_arguments(spec))
-    changed = sorted(key for key in {*found, *wanted} if found.get(key) != wanted.get(key))
-    return ", ".join(f"{key} {found.get(key)!r} instead of {wanted.get(key)!r}" for key in changed)
+    return different_settings(run.get("hyperparameters", {}), recorded_arguments(run_arguments(spec)))
 
 
 def different_settings(found: dict[str, Any], wanted: dict[str, Any]) -> str:
-    changed = [key for key in wanted if found.get(key) != wanted[key]]
-    return ", ".join(f"{key} {found.get(key)!r} instead of {wanted[key]!r}" for key in changed)
+    """Every key whose value differs between two settings (one missing counts as None), as ``key found instead of
+    wanted``; empty when they agree."""
+    changed = sorted(key for key in {*found, *wanted} if found.get(key) != wanted.get(key))
+    return ", ".join(f"{key} {found.get(key)!r} instead of {wanted.get(key)!r}" for key in changed)
 
 
 def reusable_run(name: str, spec: dict[str, Any], reuse_dirs: Sequence[Path]) -> Path | None:

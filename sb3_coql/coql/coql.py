@@ -241,20 +241,27 @@ class CoQL(OfflineAlgorithm):
         )
         return loss.item()
 
-    def _train_actor(self, batch: TrainingBatch) -> dict[str, float]:
-        """Eq. 11: one denoiser evaluation, one reverse step on its detached output, no gradient through the chain."""
-        features = batch.features
-        t, noise, noisy, predicted_noise = self.policy.noised_prediction(features, batch.actions, self.train_generator)
+    def denoising_weights(
+        self, features: th.Tensor, t: th.Tensor, noisy: th.Tensor, predicted_noise: th.Tensor, noise: th.Tensor
+    ) -> th.Tensor:
+        """
+        Eq. 11's weights exp(alpha (Q~(s, a_{t-1}, t-1) - V(s))), clipped at ``max_weight``, with a_{t-1} one reverse
+        step of ``noisy`` on the detached ``predicted_noise`` and ``noise``; no gradient reaches any network.
+        """
         with th.no_grad():
-            less_noisy = self.policy.schedule.reverse_step(
-                noisy, t, predicted_noise.detach(), self._sample_noise(noisy.shape)
-            )
-            weights = advantage_weights(
+            less_noisy = self.policy.schedule.reverse_step(noisy, t, predicted_noise.detach(), noise)
+            return advantage_weights(
                 self.policy.consistent_q_value(features, less_noisy, t - 1),
                 self.value_net(features),
                 self.temperature,
                 self.max_weight,
             )
+
+    def _train_actor(self, batch: TrainingBatch) -> dict[str, float]:
+        """Eq. 11: one denoiser evaluation, one reverse step on its detached output, no gradient through the chain."""
+        features = batch.features
+        t, noise, noisy, predicted_noise = self.policy.noised_prediction(features, batch.actions, self.train_generator)
+        weights = self.denoising_weights(features, t, noisy, predicted_noise, self._sample_noise(noisy.shape))
         loss = denoising_loss(noise, predicted_noise, weights)  # Eq. 11
         gradient_step(self.actor.optimizer, loss, self.max_grad_norm)
         return {"actor_loss": loss.item(), "mean_advantage_weight": weights.mean().item()}
