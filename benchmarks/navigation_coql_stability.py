@@ -192,18 +192,19 @@ def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] 
                 f"{probe['weight_mean']:.2f} | {probe['clipped_share']:.3f} | {probe['effective_sample_share']:.2f} | "
                 f"{probe['top1pct_weight_share']:.2f} | {probe['data_advantage_std']:.2f} |"
             )
-        last = run["probes"][-1].get("per_step")
-        if last:
+        for probe in (run["probes"][0], run["probes"][-1]):
+            if "per_step" not in probe:
+                continue
             lines += [
                 "",
-                f"At step {run['probes'][-1]['gradient_steps']}, per noise level t of the weighted loss:",
+                f"At step {probe['gradient_steps']}, per noise level t of the weighted loss:",
                 "",
                 "| t | mean w | clipped | corr(log w, data's Q - V) |",
                 "|---|---|---|---|",
                 *(
                     f"| {step} | {row['weight_mean']:.2f} | {row['clipped_share']:.3f} | "
                     f"{row['correlation_with_data_advantage']:.2f} |"
-                    for step, row in sorted(last.items(), key=lambda item: int(item[0]))
+                    for step, row in sorted(probe["per_step"].items(), key=lambda item: int(item[0]))
                 ),
             ]
         lines.append("")
