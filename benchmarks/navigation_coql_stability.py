@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from critic_probes import coql_data_weights, data_advantages, weight_concentration
 from navigation_tables import (
     COQL,
     DATASETS,
@@ -71,20 +72,13 @@ def weight_statistics(model, batch) -> dict[str, float]:
     generator), and the data's advantages."""
     import torch as th
 
-    policy = model.policy
     generator = th.Generator(device=model.device).manual_seed(0)
-    with th.no_grad():
-        features = batch.features
-        t, _, noisy, predicted_noise = policy.noised_prediction(features, batch.actions, generator)
-        noise = th.randn(noisy.shape, device=noisy.device, generator=generator)
-        weights = model.denoising_weights(features, t, noisy, predicted_noise, noise).squeeze(-1)
-        data_advantage = (policy.q_value(features, batch.actions) - model.value_net(features)).squeeze(-1)
+    t, weights = coql_data_weights(model, batch.features, batch.actions, generator)
     w = weights.cpu().numpy().astype(np.float64)
-    top = np.sort(w)[::-1][: max(1, len(w) // 100)]
+    advantage = data_advantages(model, batch.features, batch.actions)["advantage"]
     # How much the weight of a window says about the window's own action: the log-weight's correlation with the
     # data's advantage, per noise level t (the weight scores the policy's denoised a_{t-1}, not the data's a_0).
     log_weight = np.log(np.maximum(w, 1e-30))  # float32 weights underflow to 0 far below V
-    advantage = data_advantage.cpu().numpy().astype(np.float64)
     steps = t.cpu().numpy()
     per_step = {}
     for step in np.unique(steps):
@@ -98,13 +92,9 @@ def weight_statistics(model, batch) -> dict[str, float]:
             ),
         }
     return {
-        "weight_mean": float(w.mean()),
-        "weight_max": float(w.max()),
-        "clipped_share": float(np.mean(w >= model.max_weight * (1 - 1e-6))),
-        "effective_sample_share": float(w.sum() ** 2 / (len(w) * np.sum(w**2))),
-        "top1pct_weight_share": float(top.sum() / w.sum()),
-        "data_advantage_std": float(data_advantage.std().item()),
-        "data_advantage_max": float(data_advantage.max().item()),
+        **weight_concentration(w, model.max_weight),
+        "data_advantage_std": float(advantage.std()),
+        "data_advantage_max": float(advantage.max()),
         "per_step": per_step,
     }
 

@@ -1,0 +1,57 @@
+"""The critic diagnosis of benchmarks/d4rl_critic_diagnosis.py: returns-to-go, and that its numbers see a critic that
+separates the better episodes from the worse."""
+
+import numpy as np
+import pytest
+
+from sb3_coql import IQL, CoQL
+from tests.algorithm_cases import make_model
+from tests.benchmark_modules import load_benchmark
+
+
+@pytest.fixture(scope="module")
+def diagnosis():
+    return load_benchmark("d4rl_critic_diagnosis")
+
+
+def test_returns_to_go_and_which_are_known(diagnosis):
+    margin = diagnosis.HORIZON_MARGIN
+    # Episode 0 terminates after 3 steps; episode 1 is cut by the time limit after margin + 2 steps.
+    rewards = np.ones(3 + margin + 2)
+    episode_ids = np.r_[np.zeros(3), np.ones(margin + 2)].astype(int)
+    terminations = np.zeros(len(rewards), bool)
+    terminations[2] = True
+    to_go, known = diagnosis.returns_to_go(rewards, episode_ids, terminations, gamma=0.5)
+    np.testing.assert_allclose(to_go[:3], [1.75, 1.5, 1.0])
+    assert known[:3].all()
+    # Only the cut episode's first two steps lie margin steps or more before its cut.
+    np.testing.assert_array_equal(np.flatnonzero(known[3:]), [0, 1])
+    assert to_go[-1] == 1.0
+
+
+def test_medium_expert_ids_only(diagnosis):
+    with pytest.raises(ValueError, match="not a medium-expert dataset"):
+        diagnosis.medium_episode_count("sb3coql/hopper/medium-v0")
+
+
+@pytest.mark.parametrize("algo_class", [IQL, CoQL])
+def test_diagnosis_sees_the_critic_prefer_the_better_episodes(
+    diagnosis, algo_class, good_bad_env, good_bad_dataset, monkeypatch
+):
+    # The bad (reward 0) one-step episodes first, the good ones after: "medium" then "expert", as medium-expert is.
+    order = np.argsort(good_bad_dataset["rewards"], kind="stable")
+    dataset = {key: value[order] for key, value in good_bad_dataset.items()}
+    n_medium = int((dataset["rewards"] == 0).sum())
+    monkeypatch.setattr(diagnosis, "N_PER_SOURCE", 256)
+    monkeypatch.setattr(diagnosis, "N_POLICY_STATES", 64)
+    model = make_model(algo_class, good_bad_env, dataset).learn(300)
+    result = diagnosis.diagnose(model, n_medium)
+    assert result["expert_transition_share"] == pytest.approx(1 - n_medium / len(order))
+    assert result["p_expert_advantage_higher"] > 0.9
+    medium, expert = result["per_source"]["medium"], result["per_source"]["expert"]
+    assert expert["advantage_mean"] > medium["advantage_mean"]
+    # One-step episodes: the return-to-go is the reward, so Q - G is the critic's error on each source.
+    assert abs(expert["q_minus_return_to_go"]) < 0.5 and abs(medium["q_minus_return_to_go"]) < 0.5
+    weights = result["weights"]
+    assert weights["expert_weight_share"] > weights["expert_batch_share"]
+    assert 0 < weights["effective_sample_share"] <= 1
