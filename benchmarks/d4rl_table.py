@@ -55,7 +55,7 @@ from sb3_coql.files import atomic_write_text
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
 # file by path (tests/test_d4rl.py).
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from results_io import RESULTS, code_version, run_metadata, utc_now, write_report
+from results_io import DOCS, RESULTS, code_version, run_metadata, utc_now, write_report
 
 
 @dataclass(frozen=True)
@@ -602,7 +602,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=CHECKPOINT_EVERY)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--output-dir", default="/tmp/d4rl_table_runs", help="one JSON (and checkpoint) per run")
-    parser.add_argument("--table", default=str(RESULTS / "d4rl_table"), help="writes <table>.json, .md and _curves.png")
+    parser.add_argument("--table", default=str(RESULTS / "d4rl_table"), help="writes <table>.json and .md")
+    parser.add_argument("--figure", default=None, help="learning curves (default: docs/<table name>_curves.png)")
+    parser.add_argument(
+        "--report-only", action="store_true", help="report the finished runs of --output-dir, train none"
+    )
     args = parser.parse_args(argv)
 
     budget = FULL if args.full else MEDIUM if args.medium else QUICK
@@ -620,6 +624,11 @@ def main(argv: list[str] | None = None) -> None:
     for dataset_id in datasets:
         for configuration in configurations:
             for seed in args.seeds:
+                if args.report_only:
+                    finished = output_dir / f"{run_name(dataset_id, configuration, seed)}.json"
+                    if finished.is_file():
+                        results.append(json.loads(finished.read_text()))
+                    continue
                 result = run_one(
                     dataset_id,
                     configuration,
@@ -657,7 +666,7 @@ def main(argv: list[str] | None = None) -> None:
     }
     table = Path(args.table)
     write_report(report, table, markdown_table(report))
-    plot_learning_curves(report, table.with_name(f"{table.name}_curves.png"))
+    plot_learning_curves(report, Path(args.figure) if args.figure else DOCS / f"{table.name}_curves.png")
 
 
 if __name__ == "__main__":

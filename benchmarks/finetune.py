@@ -47,7 +47,7 @@ import numpy as np
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when it is imported by path.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import CurveCallback
-from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
+from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 NAVIGATION_ENV = "sb3_coql/Navigation-v0"
 NAVIGATION_DATASET = "navigation/slow-noisy-v1"
@@ -678,7 +678,7 @@ def main() -> None:
     suffix = "" if default else f"_{slug(args.dataset)}"
     runs_dir = Path(args.runs_dir or RESULTS / f"finetune_runs{suffix}")
     output = Path(args.output or RESULTS / f"finetune{suffix}")
-    figure = Path(args.figure or REPO / "docs" / f"finetune{suffix}.png")
+    figure = Path(args.figure or DOCS / f"finetune{suffix}.png")
     runs_dir.mkdir(parents=True, exist_ok=True)
 
     # Seed-major order: every seed of every method is finished before the next seed starts, so a budget cut short

@@ -54,7 +54,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 # The statistics of the navigation protocol, shared with the fine-tuning benchmark.
 from finetune import interval_estimates
-from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
+from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 NAVIGATION_ENV = "sb3_coql/Navigation-v0"
 NAVIGATION_DATASET = "navigation/noisy-v1"
@@ -807,7 +807,7 @@ def main() -> None:
     dataset_key = args.dataset.replace("/", "_").lower()
     suffix = ("" if default_env else "_" + dataset_key) + chunk_suffix
     output = Path(args.output or RESULTS / f"guidance{suffix}")
-    figure = Path(args.figure or REPO / "docs" / f"guidance{suffix}.png")
+    figure = Path(args.figure or DOCS / f"guidance{suffix}.png")
     env_key = ("navigation" if default_env else dataset_key) + chunk_suffix
     output.parent.mkdir(parents=True, exist_ok=True)
 

@@ -71,7 +71,7 @@ from sb3_coql.files import atomic_write_text
 # file by path (tests/test_navigation_tables.py).
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import CurveCallback
-from results_io import REPO, RESULTS, code_version, run_metadata, utc_now, write_report
+from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 ENV_ID = "sb3_coql/Navigation-v0"
 DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
@@ -1047,7 +1047,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     default_runs_dir = NAVIGATION_RESULTS / args.table / "runs"
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_dir
     output = Path(args.output) if args.output else NAVIGATION_RESULTS / args.table
-    figure = Path(args.figure) if args.figure else REPO / "docs" / f"navigation_{args.table}.png"
+    figure = Path(args.figure) if args.figure else DOCS / f"navigation_{args.table}.png"
     runs_dir.mkdir(parents=True, exist_ok=True)
     # The committed tables share identical runs (CoQL and IDQL of the sweep are those of the other two tables).
     reuse_dirs = [NAVIGATION_RESULTS / table / "runs" for table in TABLES if table != args.table]

@@ -24,6 +24,7 @@ from sb3_coql.files import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parent.parent
+DOCS = REPO / "docs"  # the figures the README shows
 # Versions recorded with every report (distribution names, as pip knows them).
 PACKAGES = ("torch", "stable-baselines3", "sb3-coql", "numpy", "gymnasium", "minari")
 # Results being written are no change to the code that measured them.

@@ -234,3 +234,51 @@ def test_table_puts_published_numbers_only_beside_the_same_data():
     table = runner.markdown_table(report)
     assert "| mujoco/hopper/medium-expert-v0 | 50.0 ± 10.0 | 111.1 ± 1.3 |" in table
     assert "| sb3coql/hopper/medium-expert-v0 | 50.0 ± 10.0 | n/a: our dataset |" in table
+
+
+def test_report_only_tables_the_finished_runs_without_training(tmp_path):
+    runner = load_benchmark("d4rl_table")
+    dataset_id = "sb3coql/hopper/medium-expert-v0"  # not stored here: report-only must not load it
+    iql = next(c for c in runner.CONFIGURATIONS if c.label == "IQL")
+    for seed, score in ((0, 40.0), (2, 60.0)):
+        run = {
+            "dataset": dataset_id,
+            "label": "IQL",
+            "seed": seed,
+            "mean_normalized_score": score,
+            "best_normalized_score": score + 5,
+            "gradient_steps": 5000,
+            "eval_every": 1000,
+            "train_seconds": 1.0,
+            "eval_seconds": 1.0,
+            "evaluations": [
+                {"step": 1000, "mean_normalized_score": score + 5},
+                {"step": 5000, "mean_normalized_score": score},
+            ],
+        }
+        (tmp_path / f"{runner.run_name(dataset_id, iql, seed)}.json").write_text(json.dumps(run))
+    table, figure = tmp_path / "table", tmp_path / "curves.png"
+    runner.main(
+        [
+            "--report-only",
+            "--medium",
+            "--datasets",
+            dataset_id,
+            "--algos",
+            "iql",
+            "--seeds",
+            "0",
+            "1",
+            "2",
+            "--output-dir",
+            str(tmp_path),
+            "--table",
+            str(table),
+            "--figure",
+            str(figure),
+        ]
+    )
+    report = json.loads(table.with_suffix(".json").read_text())
+    cell = report["rows"][0]["cells"]["IQL"]
+    assert cell["seeds"] == [0, 2] and cell["mean"] == 50.0 and cell["best_mean"] == 55.0
+    assert figure.is_file()
