@@ -32,6 +32,7 @@ makes sense over millions of steps (``short_budget_overrides``).
 """
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -49,7 +50,14 @@ from sb3_coql import ALGORITHMS
 from sb3_coql.common.evaluation import evaluate_d4rl
 from sb3_coql.common.hyperparameters import load_hyperparameters
 from sb3_coql.common.offline_algorithm import OfflineAlgorithm
-from sb3_coql.datasets import d4rl_task, is_d4rl_successor, make_d4rl_env, reference_scores, top_episodes
+from sb3_coql.datasets import (
+    d4rl_task,
+    is_d4rl_successor,
+    load_offline_data,
+    make_d4rl_env,
+    reference_scores,
+    top_episodes,
+)
 from sb3_coql.files import atomic_write_text
 
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
@@ -292,6 +300,20 @@ class TrainingCheckpoint(BaseCallback):
         atomic_write_text(self.run_dir / "progress.json", json.dumps(progress, indent=2))
 
 
+def dataset_fingerprint(dataset_id: str) -> str:
+    """
+    SHA-256 of the dataset's transitions (observations, actions, rewards, terminations, truncations, episodes).
+
+    A dataset sb3-coql builds (``sb3coql/*``) is rebuilt on every fresh machine, and SAC's medium policy is not
+    bit-for-bit reproducible across CPUs, so the same id can hold other data: a table must not mix runs of two builds.
+    """
+    data = load_offline_data(dataset_id)
+    digest = hashlib.sha256()
+    for array in (data.observations, data.actions, data.rewards, data.terminations, data.truncations, data.episode_ids):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
+
+
 def run_name(dataset_id: str, configuration: Configuration, seed: int) -> str:
     return f"{dataset_id.replace('/', '__')}__{configuration.slug}__seed{seed}"
 
@@ -318,6 +340,7 @@ def run_one(
     """
     name = run_name(dataset_id, configuration, seed)
     result_path, run_dir = output_dir / f"{name}.json", output_dir / name
+    fingerprint = dataset_fingerprint(dataset_id)
     if result_path.is_file():
         finished = json.loads(result_path.read_text())
         if finished.get("budget", QUICK.name) != budget.name or steps not in (None, finished["gradient_steps"]):
@@ -325,6 +348,12 @@ def run_one(
                 f"{result_path} holds a {finished.get('budget', QUICK.name)} run of {finished['gradient_steps']} "
                 f"steps, not the {budget.name} budget{f' of {steps} steps' if steps else ''} asked for. Fix: give "
                 "each budget its own --output-dir."
+            )
+        if finished.get("dataset_fingerprint", fingerprint) != fingerprint:
+            raise ValueError(
+                f"{result_path} was trained on another build of {dataset_id} (data fingerprint "
+                f"{finished['dataset_fingerprint'][:12]}, the stored dataset's is {fingerprint[:12]}). Fix: run with "
+                "the dataset that run used, or give this build its own --output-dir."
             )
         return finished
     dataset = minari.load_dataset(dataset_id)
@@ -392,6 +421,7 @@ def run_one(
         "best_step": best["step"],
         "evaluations": [{"step": e["step"], "mean_normalized_score": e["mean_normalized_score"]} for e in curve],
         "training_data": training_data.source if configuration.top_fraction is not None else dataset_id,
+        "dataset_fingerprint": fingerprint,
         "reference_returns": {"random": random_return, "expert": expert_return, "source": reference_source},
         "hyperparameters": {"source": source, **{key: repr(value) for key, value in arguments.items()}},
         "device": str(model.device),
@@ -448,9 +478,13 @@ def summarize(
                 "eval_seconds": [r["eval_seconds"] for r in runs],
             }
         published_key = d4rl_name(dataset_id)
+        fingerprints = {
+            r["dataset_fingerprint"] for r in results if r["dataset"] == dataset_id and "dataset_fingerprint" in r
+        }
         rows.append(
             {
                 "dataset": dataset_id,
+                "dataset_fingerprints": sorted(fingerprints),
                 "same_data_as_d4rl": published_key,
                 "diffusion_ql_published": DIFFUSION_QL_PUBLISHED.get(published_key) if published_key else None,
                 "coql_published": COQL_PUBLISHED.get(published_key) if published_key else None,
@@ -497,6 +531,12 @@ def markdown_table(report: dict[str, Any]) -> str:
             + " | ".join(published)
             + " |"
         )
+    for row in report["rows"]:
+        if len(row.get("dataset_fingerprints", [])) > 1:
+            lines += [
+                "",
+                f"**Warning: the runs of {row['dataset']} come from {len(row['dataset_fingerprints'])} builds of it.**",
+            ]
     lines += [
         "",
         f"Final and best-during-training score, mean over seeds [{CONFIDENCE:.0%} bootstrap interval]:",

@@ -282,3 +282,15 @@ def test_report_only_tables_the_finished_runs_without_training(tmp_path):
     cell = report["rows"][0]["cells"]["IQL"]
     assert cell["seeds"] == [0, 2] and cell["mean"] == 50.0 and cell["best_mean"] == 55.0
     assert figure.is_file()
+
+
+def test_runner_refuses_a_finished_run_of_another_build_of_the_dataset(d4rl_successors, tmp_path):
+    runner = load_benchmark("d4rl_table")
+    iql = runner.Configuration("IQL", "iql", {"batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}})
+    run = {"steps": 10, "n_eval_episodes": 1}
+    finished = runner.run_one(HOPPER, iql, 0, tmp_path, **run)
+    assert finished["dataset_fingerprint"] == runner.dataset_fingerprint(HOPPER)
+    result_path = tmp_path / f"{runner.run_name(HOPPER, iql, 0)}.json"
+    result_path.write_text(json.dumps({**finished, "dataset_fingerprint": "0" * 64}))
+    with pytest.raises(ValueError, match="another build of"):
+        runner.run_one(HOPPER, iql, 0, tmp_path, **run)
