@@ -13,7 +13,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
 import sb3_coql  # noqa: F401  (registers the environments)
-from sb3_coql import CoQL
+from sb3_coql import CoQL, DiffusionBC
 from sb3_coql.common.buffers import OfflineReplayBuffer
 from sb3_coql.datasets.loading import load_offline_data
 from sb3_coql.envs import NAVIGATION_ENV_ID
@@ -226,6 +226,31 @@ def test_coherent_selection_keeps_the_executed_mode_where_the_arg_max_switches()
     # A new episode has no tail: the first plan is the critic's choice again.
     two_mode_candidates(model, up_first=False)
     assert executed_modes(model, 2) == [-1, -1]
+
+
+def test_coherent_bc_keeps_the_executed_mode_where_sampling_switches():
+    model = make_model(
+        DiffusionBC, NAVIGATION_ENV_ID, navigation_dataset(), chunk_size=4, n_action_steps=2, batch_size=16,
+        policy_kwargs={"net_arch": [16], "n_action_samples": N_CANDIDATES},
+    )
+    up = th.zeros(4, 2)
+    up[:, 1] = 0.5
+    modes = th.stack([up.flatten(), -up.flatten()])
+
+    def sample_actions(features, generator=None):
+        # One sample: the up or the down chunk, at random, as from a two-mode dataset; N candidates: half of each.
+        if features.shape[0] == 1:
+            return modes[th.randint(0, 2, (1,), generator=generator)]
+        return modes[th.arange(features.shape[0]) % 2]
+
+    model.policy.sample_actions = sample_actions
+    model.policy.seed_sampling(0)
+    # One sample per replan, no critic: the mode is drawn anew at every replan.
+    assert len(set(executed_modes(model, 20))) == 2
+    # Among the half of the candidates closest to the unexecuted tail: the first plan's mode throughout.
+    model.policy.coherence_keep_fraction = 0.5
+    for _ in range(3):
+        assert len(set(executed_modes(model, 20))) == 1
 
 
 def test_coherence_keep_fraction_is_saved_and_checked(tmp_path):

@@ -218,8 +218,10 @@ class DiffusionPolicy(OfflinePolicy):
         of the N candidate chunks, those whose first H - k actions are closest to the previous chunk's unexecuted
         ones, and select among them (backward coherence, Bidirectional Decoding, Liu et al. 2024). It keeps the mode
         being executed where the critic cannot tell modes apart, so that the arg-max does not switch between them
-        at every replan (README, "Mode switching between replans"). 1 (default) keeps every candidate, as before;
-        it can be changed on a loaded model (``model.policy.coherence_keep_fraction = 0.25``)
+        at every replan (README, "Mode switching between replans"). A policy without a critic (DiffusionBC, as in
+        the Bidirectional Decoding paper) samples ``n_action_samples`` chunks at such a replan and takes one of the
+        kept ones uniformly. 1 (default) keeps every candidate, as before; it can be changed on a loaded model
+        (``model.policy.coherence_keep_fraction = 0.25``)
     :param n_inference_steps: denoiser calls per sampled action in ``predict``: None (default) is T, the whole
         DDPM chain; fewer than T samples by DDIM over that many evenly strided steps of the trained chain, without
         retraining. Saved with the model; it can be changed on a loaded model (``model.policy.n_inference_steps = 2``)
@@ -349,7 +351,13 @@ class DiffusionPolicy(OfflinePolicy):
     def select_action(
         self, features: th.Tensor, candidates: th.Tensor, deterministic: bool, generator: th.Generator
     ) -> th.Tensor:
-        """Energy-based selection among ``candidates`` (batch, N, action_dim); subclasses may weigh differently."""
+        """
+        Energy-based selection among ``candidates`` (batch, N, action_dim); subclasses may weigh differently. Without
+        a critic (DiffusionBC) every candidate is a sample of the policy, so one is chosen uniformly.
+        """
+        if not self.use_critic:
+            uniform = th.zeros(candidates.shape[:2], device=candidates.device)
+            return select_by_energy(candidates, uniform, 0.0, False, generator)
         scores = self.candidate_scores(features, candidates)
         temperature, standardize = self.selection_temperature, self.standardize_selection
         return select_by_energy(candidates, scores, temperature, deterministic, generator, standardize=standardize)
@@ -419,7 +427,7 @@ class DiffusionPolicy(OfflinePolicy):
         :param continuing: per observation, whether ``tails`` belong to its episode (``coherence_keep_fraction``)
         """
         with th.no_grad():
-            coherent = self.coherence_keep_fraction < 1.0 and self.use_critic and tails.shape[1] > 0
+            coherent = self.coherence_keep_fraction < 1.0 and tails.shape[1] > 0
             if not coherent or not continuing.any():
                 chunks = self._predict(observation, deterministic=deterministic)
             else:
