@@ -135,6 +135,11 @@ MEDIUM = Budget("medium", 5000, 1000, 5)
 FULL = Budget("full", None, 50_000, 10)
 # Shorter budgets: T = 5 for every diffusion policy (EDP's paper uses 1000; Diffusion-QL, IDQL and CoQL use 5).
 SHORT_BUDGET_DIFFUSION_STEPS = 5
+# EDP's DDPM-linear betas (1e-4 to 0.02) are meant for T = 1000: at T = 5 they noise an action only to alpha-bar
+# 0.95, so sampling would start from N(0, I), which the denoiser never saw (EDP scored at the random policy's level
+# in every short table until 2026-12-21). A 5-step chain takes Diffusion-QL's VP schedule, as every other row has.
+SHORT_BUDGET_BETA_SCHEDULE = "vp"
+LINEAR_SCHEDULE_ALGOS = ("edp",)
 # Diffusion-QL and EDP start their EMA actor after 1000 of their 1M-2M updates: a tenth of a shorter budget at most.
 EMA_START_SHARE = 10
 # IDQL's EMA (tau 0.001) still holds 0.999^n of the initial weights after n updates: >0.7% below 5000.
@@ -190,13 +195,16 @@ def discover_datasets() -> list[str]:
 
 def short_budget_overrides(algo: str, gradient_steps: int) -> dict[str, Any]:
     """
-    What a budget shorter than the papers' changes in a configuration: T = 5 for every diffusion policy, the EMA
+    What a budget shorter than the papers' changes in a configuration: T = 5 for every diffusion policy (with the VP
+    schedule, which reaches noise in 5 steps, where the configuration's is DDPM's linear one), the EMA
     actors started within the budget (Diffusion-QL, EDP) or not used when they cannot forget their initial weights
     (IDQL), and the actor's cosine learning-rate decay spread over the budget, as the papers spread it over theirs.
     """
     overrides: dict[str, Any] = {}
     if algo in DIFFUSION_ALGOS:
         overrides["n_diffusion_steps"] = SHORT_BUDGET_DIFFUSION_STEPS
+    if algo in LINEAR_SCHEDULE_ALGOS:
+        overrides["beta_schedule"] = SHORT_BUDGET_BETA_SCHEDULE
     if algo in EMA_ALGOS:
         overrides["step_start_ema"] = min(1000, gradient_steps // EMA_START_SHARE)
     if algo == "idql" and gradient_steps < IDQL_EMA_MIN_STEPS:

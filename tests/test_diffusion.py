@@ -28,7 +28,7 @@ def test_schedule_matches_diffusers(ours, theirs, n_steps):
 
 def test_reverse_step_matches_diffusers():
     """Same clean-action estimate and posterior variance at every step, and the same last step (no noise)."""
-    n_steps = 20
+    n_steps = 100
     schedule = DiffusionSchedule(n_steps, "linear", clip_denoised=False)
     reference = diffusers.DDPMScheduler(num_train_timesteps=n_steps, beta_start=1e-4, beta_end=2e-2, clip_sample=False)
     generator = th.Generator().manual_seed(0)
@@ -45,10 +45,19 @@ def test_reverse_step_matches_diffusers():
 
 @pytest.mark.parametrize("beta_schedule", ["linear", "cosine", "vp"])
 def test_tables_are_consistent(beta_schedule):
-    schedule = DiffusionSchedule(5, beta_schedule)
+    # DDPM's linear betas reach noise only in long chains (see the next test).
+    schedule = DiffusionSchedule(100 if beta_schedule == "linear" else 5, beta_schedule)
     assert schedule.alphas_cumprod[0] == 1.0 and schedule.noise_levels[0] == 0.0
     assert th.all(schedule.alphas_cumprod[1:] < schedule.alphas_cumprod[:-1])
     assert schedule.posterior_std[1] == 0.0  # the last reverse step adds no noise
+
+
+def test_a_chain_that_does_not_reach_noise_is_refused():
+    # Linear betas from 1e-4 to 0.02 keep 95% of the signal after 5 steps: sampling from N(0, I) would start off it.
+    with pytest.raises(ValueError, match=r"does not reach noise.*alpha-bar_T = 0\.95.*beta_schedule='vp'"):
+        DiffusionSchedule(5, "linear")
+    assert DiffusionSchedule(5, "vp").alphas_cumprod[-1] < 0.01
+    assert DiffusionSchedule(1000, "linear").alphas_cumprod[-1] < 0.01
 
 
 def test_q_sample_at_zero_is_the_clean_action():

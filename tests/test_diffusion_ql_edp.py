@@ -50,7 +50,7 @@ def test_edp_update_cost_is_the_same_for_any_T(good_bad_env, good_bad_dataset, v
     n_inference_steps = 5
     calls = {}
     for n_steps in (5, 20):
-        settings = {"n_diffusion_steps": n_steps, "n_inference_steps": n_inference_steps, **variant}
+        settings = {**SHORT_CHAIN, "n_diffusion_steps": n_steps, "n_inference_steps": n_inference_steps, **variant}
         model = make_model(EDP, good_bad_env, good_bad_dataset, **settings)
         calls[n_steps] = denoiser_calls_per_update(model)
     expected_target_calls = n_inference_steps if variant == TD3BC else 0
@@ -70,7 +70,8 @@ def test_edp_predicts_in_n_inference_steps_when_T_is_long(good_bad_env, good_bad
 @pytest.mark.parametrize(("n_diffusion_steps", "chosen", "expected"), [(10, 4, 4), (10, None, 10), (20, None, 15)])
 def test_edp_samples_at_most_15_steps_by_default(good_bad_env, good_bad_dataset, n_diffusion_steps, chosen, expected):
     """EDP's sampler takes min(T, n_inference_steps) steps, 15 unless told (EDP's DPM-Solver uses 15)."""
-    settings = {"n_diffusion_steps": n_diffusion_steps} | ({} if chosen is None else {"n_inference_steps": chosen})
+    settings = {"n_diffusion_steps": n_diffusion_steps, "beta_schedule": "vp"}
+    settings |= {} if chosen is None else {"n_inference_steps": chosen}
     assert make_model(EDP, good_bad_env, good_bad_dataset, **settings).policy.n_inference_steps == expected
 
 

@@ -28,6 +28,11 @@ VP_BETA_MAX = 10.0
 MAX_DIFFUSION_STEPS = 1000
 
 
+# The most signal alpha-bar_T that step T may keep: beyond it N(0, I) is no sample of the chain's end (DDPM's
+# linear betas reach it only from T = 70; VP and cosine at any T).
+MAX_TERMINAL_ALPHA_CUMPROD = 0.5
+
+
 def linear_beta_schedule(n_steps: int) -> th.Tensor:
     """Betas rising linearly from 1e-4 to 2e-2 (DDPM)."""
     return th.linspace(LINEAR_BETA_START, LINEAR_BETA_END, n_steps, dtype=th.float64)
@@ -80,6 +85,14 @@ class DiffusionSchedule(nn.Module):
         betas = th.cat([th.zeros(1, dtype=th.float64), BETA_SCHEDULES[beta_schedule](n_diffusion_steps)])
         alphas = 1 - betas
         alphas_cumprod = th.cumprod(alphas, dim=0)
+        if alphas_cumprod[-1] > MAX_TERMINAL_ALPHA_CUMPROD:
+            raise ValueError(
+                f"The {beta_schedule!r} schedule with n_diffusion_steps={n_diffusion_steps} does not reach noise: it "
+                f"keeps alpha-bar_T = {alphas_cumprod[-1].item():.2f} of the action's signal at step T, so sampling, "
+                "which starts from N(0, I), starts where the denoiser was never trained (DDPM's linear betas are "
+                "meant for T of about 1000). Fix: beta_schedule='vp' (Diffusion-QL's, made for short chains) or "
+                "'cosine', or more diffusion steps."
+            )
         alphas_cumprod_prev = th.cat([th.ones(1, dtype=th.float64), alphas_cumprod[:-1]])
         # q(x_{t-1} | x_t, x_0) = N(coef_start * x_0 + coef_current * x_t, posterior_variance); zero at t = 1.
         posterior_variance = betas * (1 - alphas_cumprod_prev) / (1 - alphas_cumprod).clamp(min=1e-20)
