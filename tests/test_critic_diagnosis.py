@@ -4,7 +4,7 @@ separates the better episodes from the worse."""
 import numpy as np
 import pytest
 
-from sb3_coql import IQL, CoQL
+from sb3_coql import IQL, CoQL, DiffusionQL
 from tests.algorithm_cases import make_model
 from tests.benchmark_modules import load_benchmark
 
@@ -55,3 +55,17 @@ def test_diagnosis_sees_the_critic_prefer_the_better_episodes(
     weights = result["weights"]
     assert weights["expert_weight_share"] > weights["expert_batch_share"]
     assert 0 < weights["effective_sample_share"] <= 1
+
+
+def test_diagnosis_of_a_critic_without_value_function(diagnosis, good_bad_env, good_bad_dataset, monkeypatch):
+    # Diffusion-QL's TD3 critic: Q per source and the policy's actions against the data's, no V, no actor weights.
+    order = np.argsort(good_bad_dataset["rewards"], kind="stable")
+    dataset = {key: value[order] for key, value in good_bad_dataset.items()}
+    monkeypatch.setattr(diagnosis, "N_PER_SOURCE", 256)
+    monkeypatch.setattr(diagnosis, "N_POLICY_STATES", 64)
+    model = make_model(DiffusionQL, good_bad_env, dataset).learn(200)
+    result = diagnosis.diagnose(model, int((dataset["rewards"] == 0).sum()))
+    assert "weights" not in result and "p_expert_advantage_higher" not in result
+    assert result["p_expert_q_higher"] > 0.9
+    assert result["per_source"]["expert"]["q_mean"] > result["per_source"]["medium"]["q_mean"]
+    assert np.isfinite(result["per_source"]["medium"]["policy_q_minus_data_q"])
