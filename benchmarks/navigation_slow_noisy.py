@@ -8,7 +8,9 @@ speed: it draws one at every decision. This separates what that costs from what 
 - the scripted demonstrator with the data's noise, its speed drawn once per episode (how the dataset was recorded),
   anew at every step, anew every k steps (chunks replanned every k), fixed at each speed, and with chunks whose
   actions have the data's marginals but not their correlation;
-- trained chunked BC models (the chunked table's settings) and single-action BC, over the same episodes, and
+- nearest-neighbour BC: the action of one of the data's transitions nearest to the state (no model error);
+- trained chunked BC models (the chunked table's settings; also with backward coherence between replans,
+  ``coherence_keep_fraction``) and single-action BC, over the same episodes, and
   chunked BC on nav-noisy (same noise and slits, one speed) as the control.
 
 Every row says where its episodes end: success, the solid wall between the slits (the agent reached the wall
@@ -51,6 +53,10 @@ N_MODEL_EPISODES = 200
 SEED = 0
 # The chunked navigation table's replanning interval (H = 4, k = 2).
 CHUNK_REPLAN_STEPS = 2
+# Nearest-neighbour BC: sample among the actions of this many data transitions nearest to the state.
+NEIGHBOURS = 10
+# Backward coherence (Bidirectional Decoding) over the N = 50 candidate chunks: keep 12, or 5, of them.
+COHERENCE_KEEP_FRACTIONS = (0.25, 0.1)
 OUTCOMES = ("success", "middle_wall", "slit_edge", "elsewhere", "timeout")
 # The solid wall between the two slits: |y| below the slits' inner edges.
 MIDDLE_WALL_Y = min(abs(c) for c in SLIT_CENTERS_Y) - SLIT_WIDTH / 2
@@ -133,6 +139,36 @@ def play(
     return run_episodes(act, reset, n_episodes, seed)
 
 
+def play_nearest_neighbour(dataset: str, n_neighbours: int, n_episodes: int, seed: int, n_steps: int = 1):
+    """
+    Nonparametric behaviour cloning: at every decision, the action of one of the ``n_neighbours`` data transitions
+    nearest to the state, chosen uniformly (``n_steps`` > 1: that transition's next ``n_steps`` actions of its
+    episode, executed open-loop, as a chunk). An exact sample of the data's actions near the state, with no
+    model error: what a state-only imitation of the dataset does at best.
+    """
+    from sb3_coql.datasets import load_offline_data
+
+    data = load_offline_data(dataset)
+    rng = np.random.default_rng(seed)
+    plan: list[np.ndarray] = []
+
+    def reset() -> None:
+        plan.clear()
+
+    def act(observation: np.ndarray, step: int) -> np.ndarray:
+        if not plan:
+            distances = np.sum((data.observations - observation) ** 2, axis=1)
+            start = int(rng.choice(np.argpartition(distances, n_neighbours)[:n_neighbours]))
+            episode = data.episode_ids[start]
+            for row in range(start, min(start + n_steps, data.n_transitions)):
+                if data.episode_ids[row] != episode:
+                    break
+                plan.append(data.actions[row])
+        return plan.pop(0)
+
+    return run_episodes(act, reset, n_episodes, seed)
+
+
 def play_model(model, n_episodes: int, seed: int) -> dict[str, Any]:
     """A trained model's episodes with the stochastic selection, its chunk state carried between steps."""
     memory: dict[str, Any] = {}
@@ -147,15 +183,17 @@ def play_model(model, n_episodes: int, seed: int) -> dict[str, Any]:
     return run_episodes(act, reset, n_episodes, seed)
 
 
-def train_bc(chunk_size: int, seed: int, dataset: str = NAVIGATION_SLOW_NOISY):
-    """DiffusionBC as the navigation tables train it (zoo config, quick budget)."""
+def train_bc(chunk_size: int, seed: int, dataset: str = NAVIGATION_SLOW_NOISY, **arguments: Any):
+    """DiffusionBC as the navigation tables train it (zoo config, quick budget); ``arguments`` override it."""
     import sb3_coql  # noqa: F401
     from navigation_tables import QUICK, Variant, run_arguments, run_spec
     from sb3_coql import DiffusionBC
 
     chunking = {"chunk_size": chunk_size, "n_action_steps": CHUNK_REPLAN_STEPS} if chunk_size > 1 else {}
     spec = run_spec(Variant("BC", "diffusion_bc", **chunking), dataset, seed, QUICK)
-    model = DiffusionBC("MlpPolicy", NAVIGATION_ENV_ID, dataset=dataset, seed=seed, **run_arguments(spec))
+    model = DiffusionBC(
+        "MlpPolicy", NAVIGATION_ENV_ID, dataset=dataset, seed=seed, **{**run_arguments(spec), **arguments}
+    )
     return model.learn(spec["steps"])
 
 
@@ -175,6 +213,15 @@ def main(argv: Sequence[str] | None = None) -> None:
             play(None, None, n, seed, uncorrelated_chunks=CHUNK_REPLAN_STEPS),
         ),
         *((f"speed fixed at {speed}", play(None, speed, n, seed)) for speed in SLOW_SPEEDS),
+        *(
+            (
+                f"nearest-neighbour BC on {short}, {NEIGHBOURS} neighbours"
+                + (f", chunks of {steps}" if steps > 1 else ""),
+                play_nearest_neighbour(dataset, NEIGHBOURS, N_MODEL_EPISODES, seed, steps),
+            )
+            for short, dataset in (("nav-slow-noisy", NAVIGATION_SLOW_NOISY), ("nav-noisy", NAVIGATION_NOISY))
+            for steps in (1, CHUNK_REPLAN_STEPS)
+        ),
     ]
     if args.train_bc:
         import torch as th
@@ -184,6 +231,19 @@ def main(argv: Sequence[str] | None = None) -> None:
             model = train_bc(chunk_size, seed)
             chunking = f"H = {chunk_size}, k = {CHUNK_REPLAN_STEPS}" if chunk_size > 1 else "H = 1"
             rows.append((f"BC ({chunking}, seed {seed}, 10k steps)", play_model(model, N_MODEL_EPISODES, seed)))
+            if chunk_size > 1:
+                for fraction in COHERENCE_KEEP_FRACTIONS:
+                    # The same model, each replan among the candidates closest to the unexecuted tail.
+                    model.policy.coherence_keep_fraction = fraction
+                    rows.append(
+                        (
+                            f"BC ({chunking}), coherence_keep_fraction {fraction}",
+                            play_model(model, N_MODEL_EPISODES, seed),
+                        )
+                    )
+        # A longer chain: does a finer denoiser fit the data's actions near the start better?
+        model = train_bc(4, seed, n_diffusion_steps=20)
+        rows.append((f"BC (H = 4, k = 2, T = 20, seed {seed})", play_model(model, N_MODEL_EPISODES, seed)))
         # The control: the same BC on nav-noisy, whose demonstrator has the same noise and slits, one speed.
         model = train_bc(4, seed, NAVIGATION_NOISY)
         rows.append(
