@@ -612,15 +612,19 @@ def plot_learning_curves(report: dict[str, Any], path: Path) -> Path | None:
             if len(steps) == 0:
                 continue
             style = "--" if label.startswith("Filtered BC") else "-"
-            (line,) = axis.plot(steps, scores.mean(axis=0), style, marker="o", markersize=3, label=label)
+            seeds = f"{len(scores)} seed{'s' if len(scores) > 1 else ''}"
+            (line,) = axis.plot(
+                steps, scores.mean(axis=0), style, marker="o", markersize=3, label=f"{label} ({seeds})"
+            )
             if len(scores) > 1:
                 axis.fill_between(steps, scores.min(axis=0), scores.max(axis=0), color=line.get_color(), alpha=0.15)
         axis.set_title(dataset_id)
         axis.set_xlabel("gradient steps")
         axis.set_ylabel("D4RL-normalised score")
         axis.grid(alpha=0.3)
-    axes[0][-1].legend(fontsize=8, loc="best")
-    figure.suptitle(f"{report['budget']} budget, seeds {', '.join(map(str, report['seeds']))}")
+    for axis in axes[0]:
+        axis.legend(fontsize=7, loc="best")
+    figure.suptitle(f"{report['budget']} budget: mean over each row's finished seeds, shaded from lowest to highest")
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)
