@@ -128,8 +128,9 @@ QUICK = Budget("quick", 1000, 500, 5)
 # 5000 steps evaluated every 1000 on 5 episodes. Measured here on Hopper (2026-12-15, one torch thread, the 2-core
 # machine under a load of ~4): gradient steps/s and ms per env step (N candidates scored) were CoQL 11.5 / 9.3, CoQL
 # without consistent critic 38 / 4.9, DiffusionQL 8.3 / 4.6, EDP 12 / 7.0, IDQL (LN-ResNet, batch 512) 6.6 / 27,
-# IQL 32 / 0.5, filtered BC 83 / 0.8: at most 67 min for the 8 rows of one (dataset, seed) with 1000-step episodes,
-# 6.7 core-hours for 2 datasets x 3 seeds, so 2-4 hours with one process per core (--datasets split in two).
+# IQL 32 / 0.5, filtered BC 83 / 0.8. Measured end to end on 2026-12-21 (two runs at a time on the 2-core machine):
+# 83 min for the 8 rows of one HalfCheetah seed (IDQL 39 of them), 49 min for Hopper's, so 2 datasets x 3 seeds
+# are 6.6 core-hours, about 3.5 hours with one process per core.
 MEDIUM = Budget("medium", 5000, 1000, 5)
 # The papers' budgets; Diffusion-QL evaluates every 50 epochs of 1000 steps on 10 episodes (main.py:84, 216).
 FULL = Budget("full", None, 50_000, 10)
