@@ -176,8 +176,9 @@ def markdown(records: Sequence[dict[str, Any]]) -> list[str]:
         "Mean over seeds of each row's trained models (`benchmarks/d4rl_critic_diagnosis.py`), on the dataset's own",
         f"transitions ({N_PER_SOURCE} per source; the medium part is the medium dataset's episodes).",
         "A: Q(s, a) - V(s);",
-        "P(A_e > A_m): an expert transition's advantage above a medium one's, over random pairs; Q - G: Q(s, a) minus",
-        "the discounted return-to-go of the data (reward units of the buffer); pi - data: Q(s, pi(s)) - Q(s, a_data);",
+        "P(A_e > A_m), P(Q_e > Q_m): an expert transition's advantage (value) above a medium one's, over random pairs;",
+        "Q - G: Q(s, a) minus the discounted return-to-go of the data (reward units of the buffer);",
+        "pi - data: Q(s, pi(s)) - Q(s, a_data);",
         "expert weight share: the actor loss's weight on expert transitions, against their share of the batch.",
         "",
     ]
@@ -186,9 +187,9 @@ def markdown(records: Sequence[dict[str, Any]]) -> list[str]:
         lines += [
             f"## {dataset_id}",
             "",
-            "| row | seeds | final | best | A medium | A expert | P(A_e > A_m) | Q - G medium | Q - G expert | "
-            "pi - data medium | pi - data expert | expert weight share (batch share) | ESS | clipped |",
-            "|---" * 14 + "|",
+            "| row | seeds | final | best | A medium | A expert | P(A_e > A_m) | P(Q_e > Q_m) | Q - G medium | "
+            "Q - G expert | pi - data medium | pi - data expert | expert weight share (batch share) | ESS | clipped |",
+            "|---" * 15 + "|",
         ]
         for label in dict.fromkeys(record["label"] for record in rows):
             cell = [record for record in rows if record["label"] == label]
@@ -204,7 +205,7 @@ def markdown(records: Sequence[dict[str, Any]]) -> list[str]:
                     _mean(cell, "per_source", source, key)
                     for key, source in (("advantage_mean", "medium"), ("advantage_mean", "expert"))
                 )
-                + f" | {_mean(cell, 'p_expert_advantage_higher')} | "
+                + f" | {_mean(cell, 'p_expert_advantage_higher')} | {_mean(cell, 'p_expert_q_higher')} | "
                 + " | ".join(
                     _mean(cell, "per_source", source, key)
                     for key in ("q_minus_return_to_go", "policy_q_minus_data_q")
@@ -223,9 +224,19 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--datasets", nargs="+", required=True)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--output", default=str(RESULTS / "d4rl_medium_diagnosis"))
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rewrite the Markdown from the output's JSON (the models are not committed, the JSON is)",
+    )
     args = parser.parse_args(argv)
+    output = Path(args.output)
+    if args.report_only:
+        report = json.loads(output.with_suffix(".json").read_text())
+        write_report(report, output, markdown(report["runs"]))
+        return
     records = diagnose_runs(Path(args.runs_dir), args.datasets, args.device)
-    write_report({**run_metadata("d4rl_critic_diagnosis"), "runs": records}, Path(args.output), markdown(records))
+    write_report({**run_metadata("d4rl_critic_diagnosis"), "runs": records}, output, markdown(records))
 
 
 if __name__ == "__main__":

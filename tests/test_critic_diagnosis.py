@@ -1,6 +1,8 @@
 """The critic diagnosis of benchmarks/d4rl_critic_diagnosis.py: returns-to-go, and that its numbers see a critic that
 separates the better episodes from the worse."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -69,3 +71,23 @@ def test_diagnosis_of_a_critic_without_value_function(diagnosis, good_bad_env, g
     assert result["p_expert_q_higher"] > 0.9
     assert result["per_source"]["expert"]["q_mean"] > result["per_source"]["medium"]["q_mean"]
     assert np.isfinite(result["per_source"]["medium"]["policy_q_minus_data_q"])
+
+
+def test_report_only_rewrites_the_markdown_from_the_json(diagnosis, tmp_path):
+    # The models are not committed, the JSON is: the Markdown must be reproducible from it alone.
+    record = {
+        "dataset": "sb3coql/hopper/medium-expert-v0",
+        "label": "IQL",
+        "final_normalized_score": 25.0,
+        "best_normalized_score": 27.0,
+        "p_expert_advantage_higher": 0.55,
+        "p_expert_q_higher": 0.75,
+        "per_source": {source: {"advantage_mean": -0.1, "q_minus_return_to_go": -30.0} for source in diagnosis.SOURCES},
+        "weights": {"expert_weight_share": 0.51, "expert_batch_share": 0.5, "effective_sample_share": 0.3},
+    }
+    output = tmp_path / "diagnosis"
+    (tmp_path / "diagnosis.json").write_text(json.dumps({"benchmark": "d4rl_critic_diagnosis", "runs": [record]}))
+    diagnosis.main(["--runs-dir", "unused", "--datasets", "unused", "--output", str(output), "--report-only"])
+    row = next(line for line in (tmp_path / "diagnosis.md").read_text().splitlines() if line.startswith("| IQL"))
+    assert row.split(" | ")[6:8] == ["0.55", "0.75"]
+    assert "0.51 (0.50)" in row
