@@ -1020,7 +1020,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--datasets", nargs="+", default=None,
         help=f"default: the four v1 datasets ({SWEEP_DATASET} for chunk-sweep)",
     )
-    parser.add_argument("--only", nargs="+", default=None, help="configuration labels to run (default: every row)")
+    parser.add_argument(
+        "--only", nargs="+", default=None,
+        help="configuration labels to train (default: every row); the report still covers every row",
+    )
     parser.add_argument("--chunk-size", type=int, default=4, help="H of the chunked table")
     parser.add_argument("--n-action-steps", type=int, default=2, help="k of the chunked table")
     parser.add_argument("--chunk-sizes", type=int, nargs="+", default=list(SWEEP_CHUNK_SIZES), help="H of the sweep")
@@ -1042,7 +1045,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         if unknown:
             rows = [variant.label for variant in variants]
             parser.error(f"--only {sorted(unknown)}: not rows of the {args.table} table, whose rows are {rows}")
-        variants = [variant for variant in variants if variant.label in args.only]
     datasets = args.datasets or ([SWEEP_DATASET] if args.table == "chunk-sweep" else list(DATASETS))
     default_runs_dir = NAVIGATION_RESULTS / args.table / "runs"
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_dir
@@ -1057,6 +1059,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     jobs, finished = plan_runs(variants, datasets, budget, runs_dir, reuse_dirs, args.device, args.report_only)
     if args.report_only:
         jobs = []
+    if args.only:
+        # --only picks what to train; the report stays the whole table, so a partial rerun cannot overwrite it.
+        jobs = [job for job in jobs if job["label"] in args.only]
     print(
         f"{args.table} table, {budget}: {len(finished)} runs already in {runs_dir}, {len(jobs)} to train on "
         f"{min(args.workers, max(1, len(jobs)))} worker(s)",

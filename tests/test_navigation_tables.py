@@ -133,6 +133,26 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert figure.stat().st_size > 0
 
 
+def test_only_trains_the_rows_named_and_reports_the_whole_table(tmp_path, monkeypatch):
+    # A rerun of some rows must not overwrite the committed table with those rows alone.
+    runs_dir, output = tmp_path / "runs", tmp_path / "chunked"
+    variants = {variant.label: variant for variant in tables.table_variants("chunked")}
+    for seed in (0, 1):
+        write_run(runs_dir, finished_run(variants["CoQL"], seed, 1.0, -26.0))
+    trained = []
+
+    def run_jobs(jobs, workers):
+        trained.extend(jobs)
+        return [], []
+
+    monkeypatch.setattr(tables, "run_jobs", run_jobs)
+    tables.main(["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
+                 "--figure", str(tmp_path / "figure.png"), "--steps", "20", "--eval-freq", "10",
+                 "--n-eval-episodes", "2", "--n-final-episodes", "3", "--seeds", "0", "1", "--only", "BC"])
+    assert [job["label"] for job in trained] == ["BC", "BC"]
+    assert "| CoQL | 1.00 [1.00, 1.00] (2) |" in output.with_suffix(".md").read_text()
+
+
 def test_filtered_bc_rows_train_on_the_best_episodes_and_leave_other_specs_unchanged():
     top10, top50 = tables.FILTERED_BC
     assert top10.top_fraction == 0.1 and top50.top_fraction == 0.5
