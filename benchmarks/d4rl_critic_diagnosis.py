@@ -131,12 +131,26 @@ def diagnose(model, n_medium_episodes: int, seed: int = 0) -> dict[str, Any]:
     return result
 
 
-def diagnose_runs(runs_dir: Path, datasets: Sequence[str], device: str) -> list[dict[str, Any]]:
+def diagnose_runs(
+    runs_dir: Path, datasets: Sequence[str], device: str, previous: Sequence[dict[str, Any]] = ()
+) -> list[dict[str, Any]]:
+    """
+    Diagnose every finished run of ``datasets`` in ``runs_dir`` that has its model.
+
+    :param previous: records of an earlier diagnosis; a run that has one is not diagnosed again (its model may be
+        on the machine that trained it only: models are not committed)
+    """
+    done = {(record["dataset"], record["label"], record["seed"]): record for record in previous}
     records = []
     for dataset_id in datasets:
         n_medium = medium_episode_count(dataset_id)
         for result_path in sorted(runs_dir.glob(f"{dataset_id.replace('/', '__')}__*.json")):
             run = json.loads(result_path.read_text())
+            earlier = done.get((dataset_id, run["label"], run["seed"]))
+            # The same run only: a retrained one (another final score) is diagnosed again.
+            if earlier is not None and earlier["final_normalized_score"] == run["mean_normalized_score"]:
+                records.append(earlier)
+                continue
             model_path = runs_dir / result_path.stem / "model.zip"
             if not model_path.is_file():
                 print(f"skipped {result_path.stem}: no saved model at {model_path}", flush=True)
@@ -235,7 +249,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         report = json.loads(output.with_suffix(".json").read_text())
         write_report(report, output, markdown(report["runs"]))
         return
-    records = diagnose_runs(Path(args.runs_dir), args.datasets, args.device)
+    earlier = output.with_suffix(".json")
+    previous = json.loads(earlier.read_text())["runs"] if earlier.is_file() else []
+    records = diagnose_runs(Path(args.runs_dir), args.datasets, args.device, previous)
     write_report({**run_metadata("d4rl_critic_diagnosis"), "runs": records}, output, markdown(records))
 
 

@@ -91,3 +91,15 @@ def test_report_only_rewrites_the_markdown_from_the_json(diagnosis, tmp_path):
     row = next(line for line in (tmp_path / "diagnosis.md").read_text().splitlines() if line.startswith("| IQL"))
     assert row.split(" | ")[6:8] == ["0.55", "0.75"]
     assert "0.51 (0.50)" in row
+
+
+def test_an_earlier_diagnosis_is_kept_for_runs_whose_models_are_elsewhere(diagnosis, tmp_path, monkeypatch):
+    # Seeds trained on another machine: their run JSONs are committed, their models are not.
+    dataset_id = "sb3coql/hopper/medium-expert-v0"
+    run = {"dataset": dataset_id, "label": "IQL", "algo": "iql", "seed": 0, "mean_normalized_score": 25.0}
+    (tmp_path / f"{dataset_id.replace('/', '__')}__iql__seed0.json").write_text(json.dumps(run))
+    earlier = {"dataset": dataset_id, "label": "IQL", "seed": 0, "final_normalized_score": 25.0, "q": 0.7}
+    monkeypatch.setattr(diagnosis, "medium_episode_count", lambda dataset: 10)  # nothing is diagnosed again
+    assert diagnosis.diagnose_runs(tmp_path, [dataset_id], "cpu", [earlier]) == [earlier]
+    # A retrained run (another score) is not the run the earlier record diagnosed.
+    assert diagnosis.diagnose_runs(tmp_path, [dataset_id], "cpu", [{**earlier, "final_normalized_score": 30.0}]) == []
