@@ -68,17 +68,18 @@ def test_ensemble_critic_rejects_no_critics():
         EnsembleCritic(4, 2, [16], nn.ReLU, n_critics=0)
 
 
-@pytest.mark.parametrize("beta_schedule", ["vp", "linear", "cosine"])
-def test_sampling_loop_equals_the_reverse_step_chain(beta_schedule):
+# DDPM's linear betas reach noise only with a long chain (DiffusionSchedule refuses a short one).
+@pytest.mark.parametrize("beta_schedule, n_steps", [("vp", 7), ("linear", 100), ("cosine", 7)])
+def test_sampling_loop_equals_the_reverse_step_chain(beta_schedule, n_steps):
     """``sample`` is the chain of ``reverse_step`` calls from x_T, drawing its noise in the same order."""
-    schedule = DiffusionSchedule(7, beta_schedule)
+    schedule = DiffusionSchedule(n_steps, beta_schedule)
     denoiser = NoisePredictionNetwork(2, 3, [16, 16]).eval()
     features = th.randn(10, 3)
     sampled = schedule.sample(denoiser, features, 2, th.Generator().manual_seed(1))
 
     generator = th.Generator().manual_seed(1)
     action = th.randn(10, 2, generator=generator)
-    for step in range(7, 0, -1):
+    for step in range(n_steps, 0, -1):
         t = th.full((10,), step, dtype=th.long)
         noise = th.randn(action.shape, generator=generator)
         action = schedule.reverse_step(action, t, denoiser(action, t, features), noise)
