@@ -33,6 +33,7 @@ makes sense over millions of steps (``short_budget_overrides``).
 
 import argparse
 import hashlib
+import inspect
 import json
 import sys
 import time
@@ -47,6 +48,7 @@ from minari.storage import get_dataset_path
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_coql import ALGORITHMS
+from sb3_coql.common.diffusion import reaches_noise
 from sb3_coql.common.evaluation import evaluate_d4rl
 from sb3_coql.common.hyperparameters import load_hyperparameters
 from sb3_coql.common.offline_algorithm import OfflineAlgorithm
@@ -136,11 +138,10 @@ MEDIUM = Budget("medium", 5000, 1000, 5)
 FULL = Budget("full", None, 50_000, 10)
 # Shorter budgets: T = 5 for every diffusion policy (EDP's paper uses 1000; Diffusion-QL, IDQL and CoQL use 5).
 SHORT_BUDGET_DIFFUSION_STEPS = 5
-# EDP's DDPM-linear betas (1e-4 to 0.02) are meant for T = 1000: at T = 5 they noise an action only to alpha-bar
-# 0.95, so sampling would start from N(0, I), which the denoiser never saw (EDP scored at the random policy's level
-# in every short table until 2026-12-21). A 5-step chain takes Diffusion-QL's VP schedule, as every other row has.
+# A schedule meant for T = 1000 (DDPM's linear betas, EDP's) noises an action only to alpha-bar 0.95 at T = 5, so
+# sampling would start from N(0, I), which the denoiser never saw (EDP scored at the random policy's level in every
+# short table until 2026-12-21). A 5-step chain whose schedule does not reach noise takes Diffusion-QL's VP schedule.
 SHORT_BUDGET_BETA_SCHEDULE = "vp"
-LINEAR_SCHEDULE_ALGOS = ("edp",)
 # Diffusion-QL and EDP start their EMA actor after 1000 of their 1M-2M updates: a tenth of a shorter budget at most.
 EMA_START_SHARE = 10
 # IDQL's EMA (tau 0.001) still holds 0.999^n of the initial weights after n updates: >0.7% below 5000.
@@ -194,18 +195,28 @@ def discover_datasets() -> list[str]:
     return sorted(dataset_id for dataset_id in minari.list_local_datasets() if d4rl_task(dataset_id) is not None)
 
 
-def short_budget_overrides(algo: str, gradient_steps: int) -> dict[str, Any]:
+def constructor_default(algo: str, name: str) -> Any:
+    """The default of one constructor argument of an algorithm."""
+    return inspect.signature(ALGORITHMS[algo]).parameters[name].default
+
+
+def short_budget_overrides(algo: str, gradient_steps: int, arguments: dict[str, Any] | None = None) -> dict[str, Any]:
     """
     What a budget shorter than the papers' changes in a configuration: T = 5 for every diffusion policy (with the VP
-    schedule, which reaches noise in 5 steps, where the configuration's is DDPM's linear one), the EMA
+    schedule where the configuration's, e.g. DDPM's linear one, does not reach noise in 5 steps), the EMA
     actors started within the budget (Diffusion-QL, EDP) or not used when they cannot forget their initial weights
     (IDQL), and the actor's cosine learning-rate decay spread over the budget, as the papers spread it over theirs.
+
+    :param algo: key of ``sb3_coql.ALGORITHMS``
+    :param gradient_steps: the budget
+    :param arguments: the configuration's constructor arguments (the class defaults fill what they leave out)
     """
     overrides: dict[str, Any] = {}
     if algo in DIFFUSION_ALGOS:
         overrides["n_diffusion_steps"] = SHORT_BUDGET_DIFFUSION_STEPS
-    if algo in LINEAR_SCHEDULE_ALGOS:
-        overrides["beta_schedule"] = SHORT_BUDGET_BETA_SCHEDULE
+        beta_schedule = (arguments or {}).get("beta_schedule", constructor_default(algo, "beta_schedule"))
+        if not reaches_noise(SHORT_BUDGET_DIFFUSION_STEPS, beta_schedule):
+            overrides["beta_schedule"] = SHORT_BUDGET_BETA_SCHEDULE
     if algo in EMA_ALGOS:
         overrides["step_start_ema"] = min(1000, gradient_steps // EMA_START_SHARE)
     if algo == "idql" and gradient_steps < IDQL_EMA_MIN_STEPS:
@@ -235,7 +246,7 @@ def run_hyperparameters(
     if steps is not None:
         n_timesteps = steps
     if budget.gradient_steps is not None or steps is not None:
-        arguments.update(short_budget_overrides(configuration.algo, n_timesteps))
+        arguments.update(short_budget_overrides(configuration.algo, n_timesteps, arguments))
     return n_timesteps, arguments, source
 
 

@@ -550,8 +550,11 @@ def test_the_medium_budget_lies_between_quick_and_full(runner):
     assert overrides("iql", 5000) == {"actor_lr_decay_steps": 5000}
     assert overrides("idql", 1000)["actor_ema_tau"] is None and "actor_ema_tau" not in overrides("idql", 5000)
     assert overrides("coql", 5000) == {"n_diffusion_steps": 5}
-    # EDP's linear betas would not reach noise in 5 steps: its short chain takes the VP schedule.
+    # EDP's linear betas would not reach noise in 5 steps: its short chain takes the VP schedule. The rule follows
+    # the configuration's schedule, not the algorithm's name.
     assert overrides("edp", 5000)["beta_schedule"] == "vp"
+    assert "beta_schedule" not in overrides("edp", 5000, {"beta_schedule": "cosine"})
+    assert overrides("coql", 5000, {"beta_schedule": "linear"})["beta_schedule"] == "vp"
 
 
 def test_a_run_records_the_final_and_the_best_evaluation(runner, scored_minari, tmp_path):

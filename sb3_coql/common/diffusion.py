@@ -58,6 +58,12 @@ def vp_beta_schedule(n_steps: int) -> th.Tensor:
 BETA_SCHEDULES = {"linear": linear_beta_schedule, "cosine": cosine_beta_schedule, "vp": vp_beta_schedule}
 
 
+def reaches_noise(n_diffusion_steps: int, beta_schedule: BetaScheduleName) -> bool:
+    """Whether ``beta_schedule`` with T steps noises an action to alpha-bar_T <= ``MAX_TERMINAL_ALPHA_CUMPROD``."""
+    terminal_alpha_cumprod = th.prod(1 - BETA_SCHEDULES[beta_schedule](n_diffusion_steps))
+    return bool(terminal_alpha_cumprod <= MAX_TERMINAL_ALPHA_CUMPROD)
+
+
 class DiffusionSchedule(nn.Module):
     """
     The constants of a discrete DDPM chain and the operations built on them.
@@ -85,7 +91,7 @@ class DiffusionSchedule(nn.Module):
         betas = th.cat([th.zeros(1, dtype=th.float64), BETA_SCHEDULES[beta_schedule](n_diffusion_steps)])
         alphas = 1 - betas
         alphas_cumprod = th.cumprod(alphas, dim=0)
-        if alphas_cumprod[-1] > MAX_TERMINAL_ALPHA_CUMPROD:
+        if not reaches_noise(n_diffusion_steps, beta_schedule):
             raise ValueError(
                 f"The {beta_schedule!r} schedule with n_diffusion_steps={n_diffusion_steps} does not reach noise: it "
                 f"keeps alpha-bar_T = {alphas_cumprod[-1].item():.2f} of the action's signal at step T, so sampling, "
