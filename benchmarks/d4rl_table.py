@@ -527,6 +527,17 @@ def _with_interval(mean: float | None, interval: tuple[float, float] | None) -> 
     return f"{mean:.1f}" + (f" [{interval[0]:.1f}, {interval[1]:.1f}]" if interval is not None else "")
 
 
+def observation_handling(results: list[dict[str, Any]]) -> dict[str, str]:
+    """Per configuration, whether its runs trained on normalised or raw observations (zoo entry or class default)."""
+    handling: dict[str, set[str]] = {}
+    for result in results:
+        normalized = result["hyperparameters"].get(
+            "normalize_observations", constructor_default(result["algo"], "normalize_observations")
+        )
+        handling.setdefault(result["label"], set()).add("normalised" if normalized else "raw")
+    return {label: " and ".join(sorted(kinds)) for label, kinds in handling.items()}
+
+
 def markdown_table(report: dict[str, Any]) -> str:
     """
     The final scores beside the published Diffusion-QL / CoQL numbers (mean ± std over seeds, their form), then the
@@ -551,6 +562,9 @@ def markdown_table(report: dict[str, Any]) -> str:
             + " | ".join(published)
             + " |"
         )
+    observations = report.get("protocol", {}).get("observations", {})
+    if observations:
+        lines += ["", "Observations: " + "; ".join(f"{label} {kind}" for label, kind in observations.items()) + "."]
     for row in report["rows"]:
         if len(row.get("dataset_fingerprints", [])) > 1:
             lines += [
@@ -723,6 +737,7 @@ def main(argv: list[str] | None = None) -> None:
             "n_eval_episodes": args.n_eval_episodes or budget.n_eval_episodes,
             "selection": "stochastic (softmax over Q) for candidate-selecting methods; IQL: the Gaussian's mean",
             "interval": f"{CONFIDENCE:.0%} percentile bootstrap over seeds ({BOOTSTRAP_RESAMPLES} resamples)",
+            "observations": observation_handling(results),
         },
         "seeds": args.seeds,
         **summarize(results, datasets, configurations),

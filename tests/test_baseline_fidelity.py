@@ -626,3 +626,13 @@ def test_cells_are_means_over_seeds_with_bootstrap_intervals(runner):
     assert cell["ci"] == runner.bootstrap_interval([40.0, 60.0])
     table = runner.markdown_table(report)
     assert "| d | IQL | 50.0 [40.0, 60.0] | 57.5 [45.0, 70.0] | 2 | 5 |" in table
+
+
+def test_the_table_states_which_observations_each_configuration_trained_on(runner):
+    """CoQL keeps normalised observations where the baselines take raw ones: Table 1 must say so."""
+    results = [
+        {"label": "CoQL", "algo": "coql", "hyperparameters": {}},
+        {"label": "IQL", "algo": "iql", "hyperparameters": {}},
+        {"label": "IQL, normalised", "algo": "iql", "hyperparameters": {"normalize_observations": True}},
+    ]
+    assert runner.observation_handling(results) == {"CoQL": "normalised", "IQL": "raw", "IQL, normalised": "normalised"}
