@@ -87,6 +87,11 @@ MISSING = "\u2013"
 CONFIDENCE = 0.95
 # Bootstrap resamples of a cell's interval, of every point of a learning curve, and of P(CoQL > IDQL) (slower).
 CELL_REPS = 5000
+# How a budget is read from the curves: a cell's curve has flattened unless the change of its per-seed mean between
+# the last fifth of the budget's evaluations and the fifth before has a 95% interval that excludes 0 *and* is at
+# least a material change (one episode in 20 of success, 5 of return: about one extra step per episode).
+LATE_WINDOW = 0.2
+MATERIAL_CHANGE = {"success_rate": 0.05, "mean_return": 5.0}
 CURVE_REPS = 2000
 IMPROVEMENT_REPS = 2000
 
@@ -638,6 +643,8 @@ def summarize(runs: Sequence[dict], variants: Sequence[Variant], datasets: Seque
                     if values:
                         mean, lower, upper = interval_estimate(values)
                         cell[f"{protocol}_{metric}"] = {"mean": mean, "lower": lower, "upper": upper, "n": len(values)}
+            for metric in METRICS:
+                cell[f"late_change_{metric}"] = late_change(found, metric)
             cells[variant.label][dataset] = cell
     return cells
 
@@ -859,6 +866,20 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             "",
             *comparison_lines(report["comparison"]),
         ]
+    changes = (cells[v.label][dataset]["late_change_success_rate"] for v in variants for dataset in datasets)
+    windows = [change for change in changes if change is not None]
+    if windows:
+        lines += [
+            "",
+            f"**Has the curve flattened?** Change of the success rate over the last {LATE_WINDOW:.0%} of the budget "
+            f"(per seed, the curve's mean at steps {windows[0]['last_steps']} minus its mean at "
+            f"{windows[0]['before_steps']}), mean over seeds [{CONFIDENCE:.0%} interval]: \"rising\" or "
+            f"\"falling\" where the interval excludes 0 and the change is at least "
+            f"{MATERIAL_CHANGE['success_rate']:.2f}, else \"flat\". The budget is converged for a row whose cells "
+            "are flat.",
+            "",
+            *late_change_table(cells, variants, datasets, "success_rate"),
+        ]
     lines += ["", "**Cost per run** (one torch thread)", "", *cost_lines(runs, variants, datasets)]
     shown = figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure
     lines += ["", f"Figure: `{shown}`"]
@@ -872,6 +893,47 @@ def run_curves(runs: Sequence[dict], metric: str) -> tuple[np.ndarray, np.ndarra
     common = sorted(set.intersection(*(set(run["curve"]["gradient_steps"]) for run in runs)))
     values = [dict(zip(run["curve"]["gradient_steps"], run["curve"][metric], strict=True)) for run in runs]
     return np.asarray(common), np.asarray([[by_step[step] for step in common] for by_step in values], dtype=float)
+
+
+def late_change(runs: Sequence[dict], metric: str) -> dict[str, Any] | None:
+    """
+    How much a cell was still moving at the end of its budget: per seed, the mean of the curve over the last
+    ``LATE_WINDOW`` of the budget minus its mean over the window before, as the mean over seeds with its interval
+    and a verdict ("rising" or "falling" where the interval excludes 0 and the change is material, else "flat").
+    None without two windows.
+    """
+    steps, values = run_curves(runs, metric)
+    if len(steps) == 0:
+        return None
+    end = steps.max()
+    last = steps > (1 - LATE_WINDOW) * end
+    before = (steps > (1 - 2 * LATE_WINDOW) * end) & ~last
+    if not last.any() or not before.any():
+        return None
+    mean, lower, upper = interval_estimate(values[:, last].mean(axis=1) - values[:, before].mean(axis=1))
+    verdict = "flat"
+    if lower is not None and lower > 0 and mean >= MATERIAL_CHANGE[metric]:
+        verdict = "rising"
+    elif upper is not None and upper < 0 and mean <= -MATERIAL_CHANGE[metric]:
+        verdict = "falling"
+    return {
+        "mean": mean, "lower": lower, "upper": upper, "n": len(values), "verdict": verdict,
+        "last_steps": steps[last].tolist(), "before_steps": steps[before].tolist(),
+    }
+
+
+def late_change_table(cells: dict, variants: Sequence[Variant], datasets: Sequence[str], metric: str) -> list[str]:
+    """A row per configuration: the late change of each dataset's curve and its verdict."""
+    fmt = "+" + METRICS[metric][1]
+    lines = ["| | " + " | ".join(short_name(dataset) for dataset in datasets) + " |"]
+    lines.append("|---" * (len(datasets) + 1) + "|")
+    for variant in variants:
+        row_cells = []
+        for dataset in datasets:
+            change = cells[variant.label][dataset][f"late_change_{metric}"]
+            row_cells.append(MISSING if change is None else f"{format_interval(change, fmt)} {change['verdict']}")
+        lines.append(f"| {variant.label} | " + " | ".join(row_cells) + " |")
+    return lines
 
 
 def plot_curves(

@@ -106,6 +106,31 @@ def test_intervals_contain_the_mean_and_probability_of_improvement_orders_seeds(
     assert point == pytest.approx(0.5) and lower == pytest.approx(0.5) and upper == pytest.approx(0.5)
 
 
+def test_a_curve_is_flat_unless_its_last_fifth_moved_materially_on_every_resample():
+    variant = tables.table_variants("chunked")[0]
+
+    def runs_with(late_success):
+        runs = []
+        for seed, (before, last) in enumerate(late_success):
+            run = finished_run(variant, seed, last, -30.0, budget=BUDGET)
+            run["curve"] = {
+                "gradient_steps": list(range(1000, 11_000, 1000)),
+                "success_rate": [0.0] * 6 + [before, before, last, last],
+                "mean_return": [-100.0] * 10,
+            }
+            runs.append(run)
+        return runs
+
+    rising = tables.late_change(runs_with([(0.5, 0.7), (0.4, 0.7), (0.6, 0.8)]), "success_rate")
+    assert rising["last_steps"] == [9000, 10000] and rising["before_steps"] == [7000, 8000]
+    assert rising["mean"] == pytest.approx(0.7 / 3) and rising["lower"] > 0 and rising["verdict"] == "rising"
+    # The interval excludes 0 but the change is below one episode in 20: flat.
+    assert tables.late_change(runs_with([(0.5, 0.52), (0.5, 0.53)]), "success_rate")["verdict"] == "flat"
+    assert tables.late_change(runs_with([(0.5, 0.8), (0.8, 0.5)]), "success_rate")["verdict"] == "flat"
+    assert tables.late_change(runs_with([(0.9, 0.5), (0.8, 0.4)]), "success_rate")["verdict"] == "falling"
+    assert tables.late_change([], "success_rate") is None
+
+
 def test_report_only_tables_from_the_runs_present(tmp_path):
     runs_dir, output, figure = tmp_path / "runs", tmp_path / "chunked", tmp_path / "figure.png"
     variants = {variant.label: variant for variant in tables.table_variants("chunked")}
@@ -130,6 +155,8 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     report = json.loads(output.with_suffix(".json").read_text())
     assert report["runs_finished"] == f"4 of {2 * len(variants)}" and report["runs_trained_this_invocation"] == 0
     assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
+    # Two evaluations (10, 20): the last fifth of the budget holds one, the fifth before none, so no verdict.
+    assert report["cells"]["CoQL"][DATASET]["late_change_success_rate"] is None
     assert figure.stat().st_size > 0
 
 
