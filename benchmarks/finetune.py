@@ -333,8 +333,52 @@ def interval_estimates(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
         return scores.mean(axis=0), lower, upper, "numpy percentile bootstrap"
 
 
+# (key in a run's curve, name, format): the metrics a report shows, where its runs have them.
+METRICS = (
+    ("mean_return", "return", ".1f"),
+    ("normalized_score", "normalised score", ".1f"),
+    ("success_rate", "success", ".2f"),
+)
+
+
+def metric_format(metric: str) -> str:
+    return next(fmt for key, _, fmt in METRICS if key == metric)
+
+
+def with_normalized_scores(runs: list[dict], dataset: str) -> list[dict]:
+    """
+    The runs with a ``normalized_score`` curve, 100 (R - R_random) / (R_expert - R_random), where ``dataset`` is a
+    D4RL task whose reference returns can be read here (the D4RL-normalised score of Table 1); else unchanged.
+    """
+    import minari
+
+    from sb3_coql.datasets.d4rl import d4rl_task, reference_scores
+
+    if d4rl_task(dataset) is None:
+        return runs
+    try:
+        random_return, expert_return, _ = reference_scores(minari.load_dataset(dataset))
+    except Exception as error:  # the report must not fail on a machine without the dataset
+        print(f"no normalised scores: {error}", flush=True)
+        return runs
+    scored = []
+    for run in runs:
+        returns = np.asarray(run["curve"]["mean_return"], dtype=float)
+        normalized = 100 * (returns - random_return) / (expert_return - random_return)
+        scored.append({**run, "curve": {**run["curve"], "normalized_score": normalized.tolist()}})
+    return scored
+
+
+def shown_metrics(runs: list[dict]) -> list[tuple[str, str, str]]:
+    """The metrics some run has a finite value of (navigation: success; D4RL tasks: the normalised score)."""
+    return [
+        (key, name, fmt) for key, name, fmt in METRICS
+        if any(key in run["curve"] and np.isfinite(np.asarray(run["curve"][key], dtype=float)).any() for run in runs)
+    ]
+
+
 def aggregate_curves(runs: list[dict]) -> dict[str, dict]:
-    """Per method: the eval steps and the mean and interval over seeds of return and success rate at each."""
+    """Per method: the eval steps and the mean and interval over seeds of every metric the runs have at each."""
     curves: dict[str, dict] = {}
     for method in METHODS:
         method_runs = [run for run in runs if run["method"] == method]
@@ -345,7 +389,7 @@ def aggregate_curves(runs: list[dict]) -> dict[str, dict]:
             "env_steps": method_runs[0]["curve"]["env_steps"][:n_points],
             "seeds": [run["seed"] for run in method_runs],
         }
-        for metric in ("mean_return", "success_rate"):
+        for metric in (key for key, _, _ in METRICS if all(key in run["curve"] for run in method_runs)):
             values = np.array([run["curve"][metric][:n_points] for run in method_runs], dtype=float)
             mean, lower, upper, how = interval_estimates(values)
             aggregated[metric] = {"mean": mean.tolist(), "lower": lower.tolist(), "upper": upper.tolist()}
@@ -406,7 +450,7 @@ def second_half(runs: list[dict], method: str, metric: str, online_steps: int) -
     if not values or np.isnan(values).all():
         return MISSING
     mean, lower, upper, _ = interval_estimates(np.array([values]).T)
-    fmt = ".2f" if metric == "success_rate" else ".1f"
+    fmt = metric_format(metric)
     return f"{format(mean[0], fmt)} [{format(lower[0], fmt)}, {format(upper[0], fmt)}]"
 
 
@@ -424,22 +468,19 @@ def paired_difference(runs: list[dict], method: str, other: str | None, metric: 
     if np.isnan(values).all():
         return MISSING
     mean, lower, upper, _ = interval_estimates(values)
-    fmt = ".2f" if metric == "success_rate" else ".1f"
+    fmt = metric_format(metric)
     return f"{mean[0]:+{fmt}} [{lower[0]:+{fmt}}, {upper[0]:+{fmt}}] ({len(pairs)})"
 
 
-def plot(curves: dict[str, dict], figure: Path, title: str) -> None:
+def plot(curves: dict[str, dict], metrics: list[tuple[str, str, str]], figure: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = [("mean_return", "return")]
-    if any(not np.isnan(curve["success_rate"]["mean"]).all() for curve in curves.values()):
-        metrics.append(("success_rate", "success rate"))
     fig, axes = plt.subplots(1, len(metrics), figsize=(5.5 * len(metrics), 4), squeeze=False)
     colors = {"coql": "tab:red", "iql": "tab:blue", "sac": "tab:gray"}
-    for axis, (metric, name) in zip(axes[0], metrics, strict=True):
+    for axis, (metric, name, _) in zip(axes[0], metrics, strict=True):
         for method, curve in curves.items():
             steps = np.asarray(curve["env_steps"])
             label = f"{METHODS[method]} ({len(curve['seeds'])} seeds)"
@@ -461,14 +502,15 @@ def plot(curves: dict[str, dict], figure: Path, title: str) -> None:
 
 
 def write_outputs(report: dict, output: Path, figure: Path) -> None:
-    runs = report["runs"]
+    env, dataset = report["env"], report["dataset"]
+    runs = with_normalized_scores(report["runs"], dataset)
+    metrics = shown_metrics(runs)
     curves = aggregate_curves(runs)
     report["curves"] = curves
     budget = report["budget"]
-    env, dataset = report["env"], report["dataset"]
     title = f"{env}, {dataset}: mean and {CONFIDENCE:.0%} bootstrap interval over seeds"
     if curves:
-        plot(curves, figure, title)
+        plot(curves, metrics, figure, title)
     steps = budget["online_steps"]
     seeds_done = {method: sorted(run["seed"] for run in runs if run["method"] == method) for method in METHODS}
     interval = next(iter(curves.values()))["interval"] if curves else MISSING
@@ -492,21 +534,22 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         f"One torch thread per run; {report['runs_finished']} runs finished; training and evaluation time summed "
         f"over runs {report['seconds_total'] / 60:.1f} min.",
         "",
-        f"| | return, offline start | return after {steps} env steps | return, 2nd half | success, offline start "
-        f"| success after {steps} env steps | success, 2nd half |",
-        "|---|---|---|---|---|---|---|",
+        "| | "
+        + " | ".join(
+            f"{name}, offline start | {name} after {steps} env steps | {name}, 2nd half" for _, name, _ in metrics
+        )
+        + " |",
+        "|---" * (1 + 3 * len(metrics)) + "|",
     ]
     for method, curve in curves.items():
         untrained = "" if method in OFFLINE_METHODS else " (untrained)"
-        row = [
-            f"{METHODS[method]} ({len(curve['seeds'])} seeds)",
-            cell(curve, "mean_return", 0, ".1f") + untrained,
-            cell(curve, "mean_return", -1, ".1f"),
-            second_half(runs, method, "mean_return", steps),
-            cell(curve, "success_rate", 0, ".2f") + untrained,
-            cell(curve, "success_rate", -1, ".2f"),
-            second_half(runs, method, "success_rate", steps),
-        ]
+        row = [f"{METHODS[method]} ({len(curve['seeds'])} seeds)"]
+        for metric, _, fmt in metrics:
+            row += [
+                cell(curve, metric, 0, fmt) + untrained,
+                cell(curve, metric, -1, fmt),
+                second_half(runs, method, metric, steps),
+            ]
         lines.append("| " + " | ".join(row) + " |")
     lines += [
         "",
@@ -517,24 +560,22 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         "",
         "Paired differences per seed (mean [interval] (seeds)):",
         "",
-        "| | return | success |",
-        "|---|---|---|",
+        "| | " + " | ".join(name for _, name, _ in metrics) + " |",
+        "|---" * (1 + len(metrics)) + "|",
     ]
     for method in OFFLINE_METHODS:
         if method not in curves:
             continue
-        lines.append(
-            f"| {METHODS[method]}: fine-tuned - offline start | {paired_difference(runs, method, None, 'mean_return')}"
-            f" | {paired_difference(runs, method, None, 'success_rate')} |"
-        )
+        differences = [paired_difference(runs, method, None, metric) for metric, _, _ in metrics]
+        lines.append(f"| {METHODS[method]}: fine-tuned - offline start | " + " | ".join(differences) + " |")
         if "sac" in curves:
-            lines.append(
-                f"| {METHODS[method]}: fine-tuned - SAC at {steps} env steps | "
-                f"{paired_difference(runs, method, 'sac', 'mean_return')} | "
-                f"{paired_difference(runs, method, 'sac', 'success_rate')} |"
-            )
+            differences = [paired_difference(runs, method, "sac", metric) for metric, _, _ in metrics]
+            label = f"{METHODS[method]}: fine-tuned - SAC at {steps} env steps"
+            lines.append(f"| {label} | " + " | ".join(differences) + " |")
     shown = figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure
-    lines += ["", *diagnostics_lines(runs), "", f"Figure: `{shown}`"]
+    has_success = any(metric == "success_rate" for metric, _, _ in metrics)
+    diagnostics = diagnostics_lines(runs, navigation=env == NAVIGATION_ENV, has_success=has_success)
+    lines += ["", *diagnostics, "", f"Figure: `{shown}`"]
     write_report(report, output, lines)
 
 
@@ -565,16 +606,24 @@ def offline_probe_return(run: dict, cache: dict) -> float:
     return cache[key]
 
 
-def diagnostics_lines(runs: list[dict]) -> list[str]:
-    """Training episodes and critic values at the start and end of fine-tuning, averaged over seeds."""
+def diagnostics_lines(runs: list[dict], navigation: bool = True, has_success: bool = True) -> list[str]:
+    """
+    Training episodes and critic values at the start and end of fine-tuning, averaged over seeds.
+
+    :param navigation: add what an MC return means on the navigation env
+    :param has_success: the env reports ``info["is_success"]`` (else the training success column is empty)
+    """
     lines = [
         "Diagnostics (mean over seeds): the training episodes of the online phase, and the critic's mean Q(s, a) "
         "/ V(s) on 1000 fixed offline transitions and on the last 1000 online ones, beside the discounted return "
         "the dataset's and the online episodes actually earned from those transitions (MC return; an episode cut "
-        "by the time limit counts as ended, so there it is optimistic). On navigation, with gamma = 0.99 and -1 "
-        "per step, a crash (-100) is worth exactly -100 from every state, the same as never arriving; reaching "
-        "the goal n steps ahead is worth -100 (1 - gamma^n): an MC return of -100 means the online episodes never"
-        " reached the goal.",
+        "by the time limit counts as ended, so there it is optimistic)."
+        + (
+            " On navigation, with gamma = 0.99 and -1 per step, a crash (-100) is worth exactly -100 from every "
+            "state, the same as never arriving; reaching the goal n steps ahead is worth -100 (1 - gamma^n): an MC "
+            "return of -100 means the online episodes never reached the goal."
+            if navigation else ""
+        ),
         "",
         "| | training episodes | training return | training success | Q offline (start -> end) | "
         "V offline (start -> end) | MC return offline | Q online (end) | V online (end) | MC return online (end) | "
@@ -596,7 +645,8 @@ def diagnostics_lines(runs: list[dict]) -> list[str]:
         train_return = mean_of([mean_of([x["return"] for x in e]) for e in episodes])
         train_success = mean_of([mean_of([float(x["success"]) for x in e]) for e in episodes])
         speed = mean_of([1000 * run["online_seconds"] / run["online_steps"] for run in method_runs])
-        cells = [f"{n_episodes:.1f}", f"{train_return:.1f}", f"{train_success:.2f}"]
+        success_text = MISSING if np.isnan(train_success) or not has_success else f"{train_success:.2f}"
+        cells = [f"{n_episodes:.1f}", f"{train_return:.1f}", success_text]
         if method in OFFLINE_METHODS:
             first = [run["critic_probes"][0] for run in method_runs]
             last = [run["critic_probes"][-1] for run in method_runs]
