@@ -243,6 +243,42 @@ def test_the_warm_up_setting_is_saved_and_loaded_without_unpickling(tmp_path):
     assert loaded.learning_starts == 3 * HORIZON
 
 
+@pytest.mark.parametrize("algorithm", online_cases())
+def test_a_frozen_actor_keeps_its_offline_weights_while_the_critics_fine_tune(algorithm):
+    """online_actor_learning_rate=0.0: the actor's weights stay as offline training left them, the critics learn."""
+    model = make(algorithm, ReachEnv(), offline_dataset(), online_actor_learning_rate=0.0)
+    model.learn(10)
+    actor = {name: value.clone() for name, value in model.actor.state_dict().items()}
+    critic = {name: value.clone() for name, value in model.critic.state_dict().items()}
+    model.learn(3 * HORIZON, online=True)
+    assert model._n_updates == 10 + 3 * HORIZON
+    assert model.actor.optimizer.param_groups[0]["lr"] == 0.0
+    for name, value in model.actor.state_dict().items():
+        th.testing.assert_close(value, actor[name], rtol=0, atol=0, msg=name)
+    assert any(not th.equal(value, critic[name]) for name, value in model.critic.state_dict().items())
+
+
+def test_the_online_actor_rate_applies_online_only_and_is_saved(tmp_path):
+    model = make(COQL_CASE, ReachEnv(), offline_dataset(), learning_rate=1e-3, online_actor_learning_rate=1e-5)
+    model.learn(5)
+    assert model.actor.optimizer.param_groups[0]["lr"] == 1e-3, "offline training keeps the actor's schedule"
+    model.learn(HORIZON, online=True)
+    assert model.actor.optimizer.param_groups[0]["lr"] == 1e-5
+    assert model.critic.optimizer.param_groups[0]["lr"] == 1e-3, "only the actor's rate changes"
+    model.save(tmp_path / "model")
+    assert CoQL.load(tmp_path / "model", env=ReachEnv()).online_actor_learning_rate == 1e-5
+
+
+def test_a_bad_online_actor_rate_is_refused_with_the_fix():
+    refused = r"online_actor_learning_rate must be None or a finite number >= 0, got -0.1.*0.0 freezes the actor"
+    with pytest.raises(ValueError, match=refused):
+        make(IQL_CASE, ReachEnv(), offline_dataset(), online_actor_learning_rate=-0.1)
+    model = make(IQL_CASE, ReachEnv(), offline_dataset())
+    model.online_actor_learning_rate = float("nan")  # an attribute, read again when learn(online=True) starts
+    with pytest.raises(ValueError, match="online_actor_learning_rate must be None or a finite number"):
+        model.learn(5, online=True)
+
+
 RESUMED_SETTINGS = {
     "defaults": {},
     # The save falls inside the warm-up, and the ratio still ramps: both must continue where they stopped.
@@ -253,6 +289,7 @@ RESUMED_SETTINGS = {
         "buffer_size": 50,
     },
     "random-warm-up": {"learning_starts": 3 * HORIZON, "warmup_actions": "random"},
+    "online-actor-rate": {"online_actor_learning_rate": 1e-4},
 }
 
 

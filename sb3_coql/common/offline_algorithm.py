@@ -113,6 +113,23 @@ def check_reward_normalization(mode: Any, normalize_returns: bool) -> None:
         )
 
 
+def check_online_actor_learning_rate(online_actor_learning_rate: float | None) -> None:
+    """Raise unless ``online_actor_learning_rate`` is None or a finite number >= 0."""
+    if online_actor_learning_rate is None:
+        return
+    if (
+        isinstance(online_actor_learning_rate, bool)
+        or not isinstance(online_actor_learning_rate, (int, float, np.floating, np.integer))
+        or not np.isfinite(online_actor_learning_rate)
+        or online_actor_learning_rate < 0
+    ):
+        raise ValueError(
+            f"online_actor_learning_rate must be None or a finite number >= 0, got {online_actor_learning_rate!r}. "
+            "Fix: None keeps the actor's offline schedule (restarted by learn(online=True)), 0.0 freezes the actor, "
+            "e.g. 1e-4 fine-tunes it at that constant rate."
+        )
+
+
 def check_warmup_actions(warmup_actions: str) -> None:
     """Raise if ``warmup_actions`` is not one of :data:`WARMUP_ACTIONS`."""
     if warmup_actions not in WARMUP_ACTIONS:
@@ -164,6 +181,12 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         a behaviour it never shows
     :param train_freq: online fine-tuning only: update every ``train_freq`` env steps, or ``(n, "episode")``
     :param gradient_steps: online fine-tuning only: gradient steps after each rollout (-1: as many as env steps)
+    :param online_actor_learning_rate: online fine-tuning only: the actor's constant learning rate during
+        ``learn(online=True)``; ``None`` (the default) keeps the offline schedule, which an online ``learn`` restarts
+        with ``num_timesteps`` (SB3's convention), cosine decay included. ``0.0`` freezes the actor: the critics
+        still learn from the online data and reach the actions through the selection among candidates (CoQL, IDQL,
+        DiffusionQL, EDP). A diffusion actor trained offline to the end of a decay and restarted at its full rate
+        can collapse within a few thousand online updates (CoQL on navigation, README "Offline-to-online fine-tuning")
     :param offline_data_ratio: share of every batch drawn from the offline dataset once online data exists:
         0.5 is RLPD's symmetric sampling (the default); ``None`` samples uniformly over the union of both, which is
         IQL's fine-tuning (online transitions appended to the offline data); or a schedule of the share that follows
@@ -205,6 +228,8 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     # Cosine decay of the actor's learning rate (IQL, IDQL, DiffusionBC set it with ``_set_actor_lr_decay``).
     actor_lr_decay: bool = False
     actor_lr_decay_steps: int = 1_000_000
+    # The actor's learning rate during learn(online=True); None: its offline schedule (models saved before it existed).
+    online_actor_learning_rate: float | None = None
 
     def __init__(
         self,
@@ -221,6 +246,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         gradient_steps: int = 1,
         offline_data_ratio: OfflineDataRatio = 0.5,
         warmup_actions: WarmupActions = "policy",
+        online_actor_learning_rate: float | None = None,
         normalize_observations: bool = True,
         reward_scale: float = 1.0,
         reward_bias: float = 0.0,
@@ -235,6 +261,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
     ):
         check_offline_data_ratio(offline_data_ratio)
         check_warmup_actions(warmup_actions)
+        check_online_actor_learning_rate(online_actor_learning_rate)
         check_reward_normalization(reward_normalization, normalize_returns)
         offline_data = load_offline_data(dataset) if dataset is not None else None
         env = resolve_env(env, offline_data)
@@ -266,6 +293,7 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         self.reward_normalization = reward_normalization
         self.offline_data_ratio = offline_data_ratio
         self.warmup_actions = warmup_actions
+        self.online_actor_learning_rate = online_actor_learning_rate
         self.offline_buffer = None
         self._online = False
         self._offline_data = offline_data
@@ -565,6 +593,9 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         self._update_learning_rate(self._optimizers())
         if self.actor_lr_decay:
             self._decay_actor_learning_rate()
+        if self._online and self.online_actor_learning_rate is not None:
+            update_learning_rate(self.actor.optimizer, self.online_actor_learning_rate)
+            self.logger.record("train/actor_learning_rate", self.online_actor_learning_rate)
         if self._online and self.offline_data_ratio is not None:
             # A schedule changes the share as the buffer grows: the log shows where it stands.
             self.logger.record("train/offline_data_ratio", self._offline_share())
@@ -646,9 +677,10 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
                 "from windows of whole episodes, which SB3's replay buffer does not keep. Fix: fine-tune a model "
                 "trained with chunk_size=1."
             )
-        # Checked again here: both are attributes a user may change between learn calls, as learning_starts.
+        # Checked again here: attributes a user may change between learn calls, as learning_starts.
         check_offline_data_ratio(self.offline_data_ratio)
         check_warmup_actions(self.warmup_actions)
+        check_online_actor_learning_rate(self.online_actor_learning_rate)
         if self.replay_buffer is None:
             self.replay_buffer = ReplayBuffer(
                 self.buffer_size,

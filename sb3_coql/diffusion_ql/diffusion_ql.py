@@ -98,6 +98,8 @@ class DiffusionQL(OfflineAlgorithm):
         ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
     :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps: ``"policy"`` (default,
         the offline policy's stochastic selection) or ``"random"`` (SB3's uniform actions); the base class says why
+    :param online_actor_learning_rate: online only: the actor's constant learning rate while fine-tuning (None: its
+        offline schedule, restarted; 0.0 freezes it, so the critics' fine-tuning acts through the selection alone)
     :param eta: weight of the normalised Q-maximisation term against the denoising loss (Eq. 2)
     :param max_q_backup: bootstrap from the best of 10 EMA-policy actions per next state
         (Diffusion-QL's AntMaze setting)
@@ -149,6 +151,7 @@ class DiffusionQL(OfflineAlgorithm):
         gradient_steps: int = 1,
         offline_data_ratio: OfflineDataRatio = 0.5,
         warmup_actions: WarmupActions = "policy",
+        online_actor_learning_rate: float | None = None,
         eta: float = 1.0,
         max_q_backup: bool = False,
         n_diffusion_steps: int = 5,
@@ -186,6 +189,7 @@ class DiffusionQL(OfflineAlgorithm):
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
             warmup_actions=warmup_actions,
+            online_actor_learning_rate=online_actor_learning_rate,
             normalize_observations=normalize_observations,
             reward_scale=reward_scale,
             reward_bias=reward_bias,

@@ -111,6 +111,8 @@ class EDP(DiffusionQL):
         ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
     :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps: ``"policy"`` (default,
         the offline policy's stochastic selection) or ``"random"`` (SB3's uniform actions); the base class says why
+    :param online_actor_learning_rate: online only: the actor's constant learning rate while fine-tuning (None: its
+        offline schedule, restarted; 0.0 freezes it, so the critics' fine-tuning acts through the selection alone)
     :param policy_improvement: "td3bc" (Q maximisation on a^_0, TD3 critic) or "iql" (advantage-weighted
         denoising, IQL critic)
     :param eta: "td3bc" only: weight of the normalised Q term against the denoising loss (EDP's ``alpha``)
@@ -169,6 +171,7 @@ class EDP(DiffusionQL):
         gradient_steps: int = 1,
         offline_data_ratio: OfflineDataRatio = 0.5,
         warmup_actions: WarmupActions = "policy",
+        online_actor_learning_rate: float | None = None,
         policy_improvement: PolicyImprovement = "td3bc",
         eta: float = 2.0,
         expectile: float = 0.7,
@@ -216,6 +219,7 @@ class EDP(DiffusionQL):
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
             warmup_actions=warmup_actions,
+            online_actor_learning_rate=online_actor_learning_rate,
             eta=eta,
             max_q_backup=max_q_backup,
             n_diffusion_steps=n_diffusion_steps,

@@ -71,6 +71,8 @@ class IDQL(OfflineAlgorithm):
         ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
     :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps: ``"policy"`` (default,
         the offline policy's stochastic selection) or ``"random"`` (SB3's uniform actions); the base class says why
+    :param online_actor_learning_rate: online only: the actor's constant learning rate while fine-tuning (None: its
+        offline schedule, restarted; 0.0 freezes it, so the critics' fine-tuning acts through the selection alone)
     :param expectile: the expectile tau of V's asymmetric loss (Eq. 5-6), also the tau of the selection weights
     :param actor_ema_tau: rate of an exponential moving average of the actor, updated after every actor step, that
         ``predict`` samples the candidates with (IDQL: ``actor_tau`` 0.001 from the first update,
@@ -131,6 +133,7 @@ class IDQL(OfflineAlgorithm):
         gradient_steps: int = 1,
         offline_data_ratio: OfflineDataRatio = 0.5,
         warmup_actions: WarmupActions = "policy",
+        online_actor_learning_rate: float | None = None,
         expectile: float = 0.7,
         actor_ema_tau: float | None = None,
         n_diffusion_steps: int = 5,
@@ -169,6 +172,7 @@ class IDQL(OfflineAlgorithm):
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
             warmup_actions=warmup_actions,
+            online_actor_learning_rate=online_actor_learning_rate,
             normalize_observations=normalize_observations,
             reward_scale=reward_scale,
             reward_bias=reward_bias,

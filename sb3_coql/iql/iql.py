@@ -65,6 +65,9 @@ class IQL(OfflineAlgorithm):
         ``1 - n_online / buffer_size`` (see :class:`~sb3_coql.common.offline_algorithm.OfflineAlgorithm`)
     :param warmup_actions: online only: what acts during the first ``learning_starts`` env steps: ``"policy"`` (default,
         the offline policy's stochastic selection) or ``"random"`` (SB3's uniform actions); the base class says why
+    :param online_actor_learning_rate: online only: the actor's constant learning rate while fine-tuning (None: its
+        offline schedule, restarted; IQL's own fine-tuning runs the actor at a constant 3e-4). IQL acts with its
+        Gaussian alone, so a frozen actor (0.0) cannot improve online
     :param expectile: the expectile tau of V's asymmetric loss (Eq. 5-6); 0.5 is SARSA, towards 1 is max-Q
         (IQL: 0.7 on locomotion, 0.9 on AntMaze)
     :param temperature: beta, the inverse temperature of the advantage weights (Eq. 8; IQL: 3 on
@@ -109,6 +112,7 @@ class IQL(OfflineAlgorithm):
         gradient_steps: int = 1,
         offline_data_ratio: OfflineDataRatio = 0.5,
         warmup_actions: WarmupActions = "policy",
+        online_actor_learning_rate: float | None = None,
         expectile: float = 0.7,
         temperature: float = 3.0,
         max_weight: float = 100.0,
@@ -140,6 +144,7 @@ class IQL(OfflineAlgorithm):
             gradient_steps=gradient_steps,
             offline_data_ratio=offline_data_ratio,
             warmup_actions=warmup_actions,
+            online_actor_learning_rate=online_actor_learning_rate,
             normalize_observations=normalize_observations,
             reward_scale=reward_scale,
             reward_bias=reward_bias,
