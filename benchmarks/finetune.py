@@ -55,13 +55,16 @@ NAVIGATION_DATASET = "navigation/slow-noisy-v1"
 METHODS = {"coql": "CoQL", "iql": "IQL", "sac": "SAC from scratch"}
 OFFLINE_METHODS = ("coql", "iql")
 QUICK = {
-    "offline_steps": 5000,
+    # Navigation: its zoo configs' budget; elsewhere (MuJoCo): the medium Table 1 budget (see quick_offline_steps).
+    "offline_steps": None,
     "online_steps": 5000,
     "eval_freq": 500,
     "n_eval_episodes": 10,
-    # About 20 min per seed for the three methods on the shared 2-core machine (one thread each), so 3 seeds.
-    "seeds": [0, 1, 2],
+    # About 25 min per seed for the three methods on navigation on the shared 2-core machine (one thread each).
+    "seeds": [0, 1, 2, 3, 4],
 }
+QUICK_NAVIGATION_OFFLINE_STEPS = 10_000
+QUICK_OFFLINE_STEPS = 5000
 # offline_steps None: the zoo config's n_timesteps.
 FULL = {
     "offline_steps": None,
@@ -75,6 +78,18 @@ BOOTSTRAP_REPS = 5000
 # Transitions (offline and online) the critic is probed on at every evaluation.
 N_PROBE = 1000
 MISSING = "\u2013"
+# The fine-tuning settings of the benchmark's budgets, chosen from the 2026-12-15 diagnostics: the offline policy
+# collects 1000 env steps before the first update, and the offline share of each batch falls from 1 to RLPD's 0.5 while
+# the online buffer fills its first 2000 transitions, so the first updates do not draw half of every batch from a
+# handful of online transitions.
+RECOMMENDED_SETTINGS: dict[str, Any] = {
+    "learning_starts": 1000,
+    "warmup_actions": "policy",
+    "offline_data_ratio": "linear:1.0:0.5:0.1",  # as parse_ratio writes linear:1:0.5:0.1
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "buffer_size": 20_000,
+}
 # The fine-tuning settings every run records in its "hyperparameters", with the value of runs that predate a setting.
 FINETUNE_DEFAULTS: dict[str, Any] = {
     "learning_starts": 0,
@@ -204,6 +219,11 @@ def ratio_value(ratio: float | str | None) -> Any:
 
     start, end, end_fraction = (float(part) for part in ratio.split(":")[1:])
     return LinearSchedule(start, end, end_fraction)
+
+
+def quick_offline_steps(env_id: str) -> int:
+    """The quick budget's offline gradient steps: navigation's zoo budget there, the medium Table 1 budget elsewhere."""
+    return QUICK_NAVIGATION_OFFLINE_STEPS if env_id == NAVIGATION_ENV else QUICK_OFFLINE_STEPS
 
 
 def offline_hyperparameters(method: str, env_id: str, dataset: str, offline_steps: int | None) -> tuple[int, dict]:
@@ -678,25 +698,30 @@ def main() -> None:
     parser.add_argument("--dataset", default=NAVIGATION_DATASET)
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--seeds", type=int, nargs="+", default=None)
-    parser.add_argument("--offline-steps", type=int, default=None, help=f"quick: {QUICK['offline_steps']}")
+    parser.add_argument(
+        "--offline-steps", type=int, default=None,
+        help=f"quick: {QUICK_NAVIGATION_OFFLINE_STEPS} on navigation, {QUICK_OFFLINE_STEPS} elsewhere",
+    )
     parser.add_argument("--online-steps", type=int, default=None, help=f"quick: {QUICK['online_steps']}")
     parser.add_argument("--eval-freq", type=int, default=None, help=f"env steps, quick: {QUICK['eval_freq']}")
     parser.add_argument("--n-eval-episodes", type=int, default=None, help=f"quick: {QUICK['n_eval_episodes']}")
     parser.add_argument(
-        "--offline-data-ratio", type=parse_ratio, default=0.5,
+        "--offline-data-ratio", type=parse_ratio, default=RECOMMENDED_SETTINGS["offline_data_ratio"],
         help="share of each fine-tuning batch from the offline data; 'none': append online data (IQL's fine-tuning); "
         "'linear:START:END:END_FRACTION': SB3's LinearSchedule of the online buffer's free capacity, e.g. "
         "linear:1:0.5:0.1 goes from all offline to 50/50 while the buffer fills its first tenth",
     )
     parser.add_argument(
-        "--learning-starts", type=int, default=0, help="fine-tuning: env steps collected before the first update"
+        "--learning-starts", type=int, default=RECOMMENDED_SETTINGS["learning_starts"],
+        help="fine-tuning: env steps collected before the first update",
     )
     parser.add_argument(
         "--warmup-actions", choices=["policy", "random"], default="policy",
         help="fine-tuning: what acts during --learning-starts (the offline policy, or SB3's uniform actions)",
     )
     parser.add_argument(
-        "--buffer-size", type=int, default=None, help="fine-tuning: online buffer capacity (default: 1M)"
+        "--buffer-size", type=int, default=RECOMMENDED_SETTINGS["buffer_size"],
+        help="fine-tuning: online buffer capacity",
     )
     parser.add_argument("--train-freq", default="1", help="fine-tuning: env steps per update, or e.g. '1,episode'")
     parser.add_argument("--gradient-steps", type=int, default=1, help="fine-tuning: per update (-1: as many as steps)")
@@ -710,6 +735,8 @@ def main() -> None:
 
     budget_name = "full" if args.full else "quick"
     budget = dict(FULL if args.full else QUICK)
+    if not args.full:
+        budget["offline_steps"] = quick_offline_steps(args.env)
     for key in ("offline_steps", "online_steps", "eval_freq", "n_eval_episodes", "seeds"):
         if getattr(args, key) is not None:
             budget[key] = getattr(args, key)
@@ -722,7 +749,7 @@ def main() -> None:
     budget["learning_starts"] = args.learning_starts
     budget["warmup_actions"] = args.warmup_actions
     budget["buffer_size"] = args.buffer_size
-    if any(budget[key] != default for key, default in FINETUNE_DEFAULTS.items()):
+    if any(budget[key] != value for key, value in RECOMMENDED_SETTINGS.items()):
         budget_name = "custom"
     default = args.env == NAVIGATION_ENV and args.dataset == NAVIGATION_DATASET
     suffix = "" if default else f"_{slug(args.dataset)}"
@@ -740,7 +767,7 @@ def main() -> None:
             path = runs_dir / f"{name}.json"
             if path.exists():
                 run = json.loads(path.read_text())
-                if same_budget(run, budget):
+                if same_budget(run, budget, args.env):
                     finished.append(run)
                     continue
                 print(f"{path} was run with another budget: training it again", flush=True)
@@ -764,11 +791,18 @@ def main() -> None:
         write_all(args, budget, budget_name, finished, output, figure, 0.0)
 
 
-def same_budget(run: dict, budget: dict) -> bool:
-    """Whether a finished run used this budget (SAC has no offline phase; None offline steps: the zoo config's)."""
+def same_budget(run: dict, budget: dict, env_id: str) -> bool:
+    """
+    Whether a finished run used this budget and today's zoo configuration of its method (SAC has no offline phase
+    and SB3's defaults; None offline steps: the zoo config's).
+    """
     same_online = all(run[key] == budget[key] for key in ("online_steps", "eval_freq", "n_eval_episodes"))
     if run["method"] == "sac":
         return same_online
+    _, zoo = offline_hyperparameters(run["method"], env_id, run["dataset"], budget["offline_steps"])
+    recorded = {key: value for key, value in run["hyperparameters"].items() if key not in FINETUNE_DEFAULTS}
+    if json.dumps(recorded, sort_keys=True) != json.dumps(zoo, sort_keys=True):
+        return False
     same_settings = all(
         json.dumps(run["hyperparameters"].get(key, default)) == json.dumps(budget[key])
         for key, default in FINETUNE_DEFAULTS.items()

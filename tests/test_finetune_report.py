@@ -1,4 +1,4 @@
-"""benchmarks/finetune.py's report without training: which metrics it shows for navigation and for a D4RL task."""
+"""benchmarks/finetune.py without training: the metrics its report shows (navigation, D4RL), what it resumes."""
 import json
 
 import pytest
@@ -66,3 +66,18 @@ def test_a_d4rl_task_reports_the_normalised_score_and_no_success(tmp_path, monke
     assert "MC return of -100" not in text
     report = json.loads((tmp_path / "hopper.json").read_text())
     assert report["curves"]["iql"]["normalized_score"]["mean"] == pytest.approx([10.0, 15.0, 20.5])
+
+
+def test_a_run_is_resumed_only_with_the_budget_and_the_zoo_config_it_ran_with():
+    dataset, env = "navigation/slow-noisy-v1", finetune.NAVIGATION_ENV
+    budget = {"online_steps": 20, "eval_freq": 10, "n_eval_episodes": 2, "offline_steps": 30,
+              **{key: finetune.RECOMMENDED_SETTINGS[key] for key in finetune.FINETUNE_DEFAULTS}}
+    _, zoo = finetune.offline_hyperparameters("coql", env, dataset, 30)
+    run = finished_run("coql", 0, [0.0] * 3, [0.0] * 3, dataset)
+    run["hyperparameters"] = {**zoo, **{key: budget[key] for key in finetune.FINETUNE_DEFAULTS}}
+    assert finetune.same_budget(run, budget, env)
+    assert not finetune.same_budget(run, {**budget, "learning_starts": 0}, env)
+    assert not finetune.same_budget(run, {**budget, "online_steps": 40}, env)
+    # The zoo entry changed since the run (here: its learning rate): the run is trained again.
+    stale = {**run, "hyperparameters": {**run["hyperparameters"], "learning_rate": 0.123}}
+    assert not finetune.same_budget(stale, budget, env)
