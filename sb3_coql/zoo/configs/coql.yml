@@ -17,6 +17,11 @@ sb3_coql/Navigation-v0:
   # decay 0.74 at 10k, on the same critic and the same advantage weights.
   actor_lr_decay: true
   actor_lr_decay_steps: 10000
+  # Online fine-tuning (learn(online=True)) keeps the actor as offline training left it; the critics fine-tune and
+  # reach the actions through the selection. Measured (slow-noisy-v1, seed 0, 10k offline steps, 5k env steps;
+  # benchmarks/results/finetune_runs/diagnostics/v1_online_actor_rate/): the actor restarted at 1e-3 went from 0.9
+  # success to 0.0 within 1000 updates, restarted at 1e-4 too; frozen, it ended at 1.0 (return -113.6 -> -88.9).
+  online_actor_learning_rate: 0.0
 
 sb3_coql/Bandit-v0:
   # The settings of the paper's bandit figure as `python -m sb3_coql.experiments.bandit_critic` runs them.
