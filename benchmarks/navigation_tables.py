@@ -277,9 +277,11 @@ def run_arguments(spec: dict[str, Any]) -> dict[str, Any]:
     """The constructor arguments of a run: the zoo config's Navigation-v0 entry, the variant's and the chunking."""
     import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
     from sb3_coql import ALGORITHMS
-    from sb3_coql.common.hyperparameters import load_hyperparameters
+    from sb3_coql.common.hyperparameters import load_hyperparameters, without_online_settings
 
+    # Offline runs: the zoo entry's fine-tuning settings change nothing, so they neither enter nor invalidate a run.
     _, hyperparameters = load_hyperparameters(spec["algo"], ENV_ID, dataset=spec["dataset"])
+    hyperparameters = without_online_settings(hyperparameters)
     parameters = inspect.signature(ALGORITHMS[spec["algo"]]).parameters
     if "actor_lr_decay" in parameters and {**hyperparameters, **spec["arguments"]}.get(
         "actor_lr_decay", parameters["actor_lr_decay"].default

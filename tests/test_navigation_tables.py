@@ -191,3 +191,14 @@ def test_filtered_bc_rows_train_on_the_best_episodes_and_leave_other_specs_uncha
     bc = next(v for v in tables.table_variants("single") if v.label == "DiffusionBC")
     assert "top_fraction" not in tables.run_spec(bc, DATASET, 0, BUDGET)
     assert len({top10.key, top50.key, bc.key}) == 3
+
+
+def test_the_zoo_entrys_fine_tuning_settings_neither_enter_nor_invalidate_an_offline_run():
+    from sb3_coql.common.hyperparameters import load_hyperparameters
+
+    coql = next(variant for variant in tables.table_variants("single") if variant.label == "CoQL")
+    _, zoo = load_hyperparameters("coql", tables.ENV_ID, dataset=DATASET)
+    assert zoo["online_actor_learning_rate"] == 0.0, "CoQL's navigation entry fine-tunes with the actor frozen"
+    arguments = tables.run_arguments(tables.run_spec(coql, DATASET, 0, BUDGET))
+    # So the tables' runs trained before the entry had it are not stale: their recorded arguments are these.
+    assert "online_actor_learning_rate" not in arguments and arguments["learning_rate"] == zoo["learning_rate"]

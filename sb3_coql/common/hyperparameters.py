@@ -42,6 +42,18 @@ RUN_KEYS = ("n_timesteps", "policy", "dataset")
 PER_DATASET_KEY = "per_dataset"
 # Constructor arguments whose string value rl_zoo3 reads as a Python expression; other strings are the value itself.
 EXPRESSION_KEYS = ("policy_kwargs",)
+# Constructor arguments that only learn(online=True) reads: offline training is the same whatever their value.
+ONLINE_ONLY_KEYS = (
+    "buffer_size", "learning_starts", "train_freq", "gradient_steps", "offline_data_ratio", "warmup_actions",
+    "online_actor_learning_rate",
+)
+
+
+def without_online_settings(hyperparameters: dict[str, Any]) -> dict[str, Any]:
+    """``hyperparameters`` less the fine-tuning settings (``ONLINE_ONLY_KEYS``): what offline training depends on."""
+    return {key: value for key, value in hyperparameters.items() if key not in ONLINE_ONLY_KEYS}
+
+
 def _read_config(algo: str, config_dir: Path) -> tuple[Path, dict[str, Any]]:
     path = Path(config_dir) / f"{algo}.yml"
     if not path.is_file():
