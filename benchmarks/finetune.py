@@ -1,18 +1,21 @@
 """Offline-to-online fine-tuning (issue 15): offline training, then ``learn(online=True)`` in the env, against SB3's
 own SAC trained from scratch for the same number of env steps and against the offline starting point.
 
-For every method and seed: CoQL and IQL train offline on the dataset for ``offline_steps`` gradient steps, then
-fine-tune for ``online_steps`` env steps (one gradient step per env step, batches half offline, half online: the
-library's RLPD default ``offline_data_ratio=0.5``, or ``--offline-data-ratio``, which also takes a schedule that follows
-the online buffer's growth; ``learning_starts=0`` so the offline policy acts and updates from the first step, or
-``--learning-starts`` env steps collected before the first update by the offline policy or, with
-``--warmup-actions=random``, by SB3's uniformly random actions); SAC (SB3's defaults) learns from scratch for the same
-``online_steps``. Every ``eval_freq`` env steps, and once before the first env step (for CoQL and IQL: the offline
+For every method and seed: CoQL and IQL train offline on the dataset for ``offline_steps`` gradient steps (quick:
+navigation's zoo budget of 10k there, 5k elsewhere), then fine-tune for ``online_steps`` env steps with the settings of
+``RECOMMENDED_SETTINGS`` unless the command line changes them: one gradient step per env step, the first 1000 env
+steps collected by the offline policy itself before any update (``--learning-starts``, ``--warmup-actions``), and an
+offline share of each batch that falls from 1 to RLPD's 0.5 while the online buffer fills its first 2000 transitions
+(``--offline-data-ratio linear:1:0.5:0.1 --buffer-size 20000``; a fixed share or ``none``, IQL's append, also work).
+The zoo entry's fine-tuning settings apply (CoQL on navigation: ``online_actor_learning_rate=0.0``, the actor kept as
+offline training left it). SAC (SB3's defaults) learns from scratch for the same ``online_steps``. Every
+``eval_freq`` env steps, and once before the first env step (for CoQL and IQL: the offline
 starting point), SB3's ``EvalCallback`` rolls the policy out for ``n_eval_episodes`` episodes with
 ``deterministic=False`` (the paper's stochastic energy-based selection for CoQL, IQL's and SAC's Gaussian sample).
-Return and success rate against env steps are aggregated as the mean over seeds with a 95% stratified-bootstrap interval
-(``rliable``; a plain numpy percentile bootstrap when it is not installed). The critic's values on offline and online
-transitions (and the discounted returns the online episodes actually earned) are recorded at every evaluation, to tell
+Return, success rate (where the env reports it) and the D4RL-normalised score (on D4RL tasks) against env steps are
+aggregated as the mean over seeds with a 95% stratified-bootstrap interval (``rliable``; a plain numpy percentile
+bootstrap when it is not installed). The critic's values on offline and online transitions (and the discounted returns
+the online episodes actually earned) are recorded at every evaluation, to tell
 why fine-tuning helps or does not.
 
 Writes ``benchmarks/results/finetune.{json,md}`` and ``docs/finetune.png`` (other datasets: ``finetune_<name>``).
@@ -21,7 +24,8 @@ leaves nothing behind); running the same command again skips the finished runs a
 scratch (runs are a few minutes each on the quick budget). ``--report-only`` trains nothing and rewrites the tables and
 the figure from the finished runs.
 
-    # quick budget (CPU, one process: about 60 min for 3 seeds on a loaded 2-core machine)
+    # quick budget (CPU, one torch thread: about 25 min per seed on navigation, 15 on Hopper; --seeds splits the
+    # seeds between processes writing the same runs folder, then --report-only reports them all)
     python benchmarks/finetune.py
     # full budget (GPU / long): the zoo config's offline budget, 50k env steps, 50 evaluation episodes
     python benchmarks/finetune.py --full --device cuda
