@@ -454,6 +454,28 @@ def ratio_text(ratio: float | str | None, buffer_size: int | None = None) -> str
     return f"a share {ratio} of every batch from the offline data (`offline_data_ratio={ratio}`; 0.5 is RLPD's)"
 
 
+def online_actor_text(runs: list[dict]) -> str:
+    """What each fine-tuned method's actor learns at online, from the runs' zoo settings."""
+    parts = []
+    for method in OFFLINE_METHODS:
+        rates = {run["hyperparameters"].get("online_actor_learning_rate") for run in runs if run["method"] == method}
+        if not rates:
+            continue
+        rate = rates.pop() if len(rates) == 1 else "mixed"
+        if rate is None:
+            decays = any(run["hyperparameters"].get("actor_lr_decay_steps") for run in runs if run["method"] == method)
+            what = (
+                "its offline schedule, restarted (a cosine decay that follows `num_timesteps`, which counts env steps "
+                "from 0 there)" if decays else "its offline learning rate"
+            )
+        elif rate == 0:
+            what = "nothing (`online_actor_learning_rate=0.0`: the actor stays as offline training left it)"
+        else:
+            what = f"a constant `online_actor_learning_rate={rate}`"
+        parts.append(f"{METHODS[method]}'s actor learns online at {what}")
+    return "; ".join(parts) + "." if parts else ""
+
+
 def cell(curve: dict, metric: str, index: int, fmt: str) -> str:
     values = curve[metric]
     mean, lower, upper = values["mean"][index], values["lower"][index], values["upper"][index]
@@ -545,9 +567,8 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         f"{budget['offline_steps'] or 'the zoo config n_timesteps of'} gradient steps (zoo-config hyperparameters, "
         f"`sb3_coql/zoo/configs/<algo>.yml`; IQL's actor learning-rate decay spans the offline phase), then fine-tune "
         f"with `learn({steps}, online=True)`: {steps} env steps, {updates_text(budget)}, {warmup_text(budget)}, "
-        f"{ratio_text(budget['offline_data_ratio'], budget.get('buffer_size'))}. IQL's cosine decay of the actor's "
-        f"learning rate restarts with the online phase (it follows `num_timesteps`, which counts env steps from 0 "
-        f"there). SAC is SB3's "
+        f"{ratio_text(budget['offline_data_ratio'], budget.get('buffer_size'))}. {online_actor_text(runs)} "
+        f"SAC is SB3's "
         f"`SAC('MlpPolicy')` with its defaults (`learning_starts=100`, [256, 256], auto entropy), trained from "
         f"scratch for the same {steps} env steps. Evaluation: SB3's `EvalCallback` with `deterministic=False` "
         f"(CoQL: sampling among the N candidates by the softmax over Q, the paper's protocol; IQL and SAC: their "
