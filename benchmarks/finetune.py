@@ -465,14 +465,14 @@ def online_actor_text(runs: list[dict]) -> str:
         if rate is None:
             decays = any(run["hyperparameters"].get("actor_lr_decay_steps") for run in runs if run["method"] == method)
             what = (
-                "its offline schedule, restarted (a cosine decay that follows `num_timesteps`, which counts env steps "
-                "from 0 there)" if decays else "its offline learning rate"
+                "learns online on its offline schedule, restarted (a cosine decay that follows `num_timesteps`, which "
+                "counts env steps from 0 there)" if decays else "learns online at its offline learning rate"
             )
         elif rate == 0:
-            what = "nothing (`online_actor_learning_rate=0.0`: the actor stays as offline training left it)"
+            what = "is frozen online (`online_actor_learning_rate=0.0`: it stays as offline training left it)"
         else:
-            what = f"a constant `online_actor_learning_rate={rate}`"
-        parts.append(f"{METHODS[method]}'s actor learns online at {what}")
+            what = f"learns online at a constant `online_actor_learning_rate={rate}`"
+        parts.append(f"{METHODS[method]}'s actor {what}")
     return "; ".join(parts) + "." if parts else ""
 
 
