@@ -531,7 +531,10 @@ def observation_handling(results: list[dict[str, Any]]) -> dict[str, str]:
     """Per configuration, whether its runs trained on normalised or raw observations (zoo entry or class default)."""
     handling: dict[str, set[str]] = {}
     for result in results:
-        normalized = result["hyperparameters"].get(
+        if "algo" not in result:  # a run file written before runs recorded their algorithm
+            handling.setdefault(result["label"], set()).add("not recorded")
+            continue
+        normalized = result.get("hyperparameters", {}).get(
             "normalize_observations", constructor_default(result["algo"], "normalize_observations")
         )
         handling.setdefault(result["label"], set()).add("normalised" if normalized else "raw")

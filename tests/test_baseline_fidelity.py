@@ -636,3 +636,4 @@ def test_the_table_states_which_observations_each_configuration_trained_on(runne
         {"label": "IQL, normalised", "algo": "iql", "hyperparameters": {"normalize_observations": True}},
     ]
     assert runner.observation_handling(results) == {"CoQL": "normalised", "IQL": "raw", "IQL, normalised": "normalised"}
+    assert runner.observation_handling([{"label": "IQL"}]) == {"IQL": "not recorded"}
