@@ -741,15 +741,21 @@ def main() -> None:
         help="fine-tuning: env steps collected before the first update",
     )
     parser.add_argument(
-        "--warmup-actions", choices=["policy", "random"], default="policy",
+        "--warmup-actions", choices=["policy", "random"], default=RECOMMENDED_SETTINGS["warmup_actions"],
         help="fine-tuning: what acts during --learning-starts (the offline policy, or SB3's uniform actions)",
     )
     parser.add_argument(
         "--buffer-size", type=int, default=RECOMMENDED_SETTINGS["buffer_size"],
         help="fine-tuning: online buffer capacity",
     )
-    parser.add_argument("--train-freq", default="1", help="fine-tuning: env steps per update, or e.g. '1,episode'")
-    parser.add_argument("--gradient-steps", type=int, default=1, help="fine-tuning: per update (-1: as many as steps)")
+    parser.add_argument(
+        "--train-freq", default=str(RECOMMENDED_SETTINGS["train_freq"]),
+        help="fine-tuning: env steps per update, or e.g. '1,episode'",
+    )
+    parser.add_argument(
+        "--gradient-steps", type=int, default=RECOMMENDED_SETTINGS["gradient_steps"],
+        help="fine-tuning: per update (-1: as many as steps)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: the machine is shared)")
     parser.add_argument("--runs-dir", default=None, help="one JSON per finished run (default: results/finetune_runs)")

@@ -591,11 +591,11 @@ class OfflineAlgorithm(CheckedSaveLoadMixin, OffPolicyAlgorithm):
         """``gradient_steps`` updates, each ``_train_step`` on a fresh minibatch, with the losses logged."""
         self.policy.set_training_mode(True)
         self._update_learning_rate(self._optimizers())
-        if self.actor_lr_decay:
-            self._decay_actor_learning_rate()
         if self._online and self.online_actor_learning_rate is not None:
             update_learning_rate(self.actor.optimizer, self.online_actor_learning_rate)
             self.logger.record("train/actor_learning_rate", self.online_actor_learning_rate)
+        elif self.actor_lr_decay:
+            self._decay_actor_learning_rate()
         if self._online and self.offline_data_ratio is not None:
             # A schedule changes the share as the buffer grows: the log shows where it stands.
             self.logger.record("train/offline_data_ratio", self._offline_share())
