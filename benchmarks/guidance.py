@@ -482,6 +482,33 @@ def run_one(task: str, seed: int, budget: dict, args, path: Path) -> dict:
     return record
 
 
+def stored_run(path: Path, task: str, args, budget: dict[str, Any]) -> dict[str, Any]:
+    """
+    A finished run, reused only if it was trained on the data, chunking and budget asked for now.
+
+    :raises ValueError: naming the file and what differs (e.g. a run on an older dataset version), instead of
+        reporting it under the new request
+    """
+    run = json.loads(path.read_text())
+    requested = {
+        "env": BANDIT_ENV if task == "bandit" else args.env,
+        "dataset": BANDIT_DATASET if task == "bandit" else args.dataset,
+        "chunking": chunking_of(args) if task != "bandit" else {},
+        "budget": {key: budget[key] for key in budget if key != "seeds"},
+    }
+    differences = [
+        f"{key} {run.get(key, {} if key == 'chunking' else None)!r} (asked: {value!r})"
+        for key, value in requested.items()
+        if run.get(key, {} if key == "chunking" else None) != value
+    ]
+    if differences:
+        raise ValueError(
+            f"{path} was run with {', '.join(differences)}; move it away (e.g. rename it with a _v0 suffix) or "
+            "choose another --output so the report does not mix runs"
+        )
+    return run
+
+
 def chunking_of(args) -> dict[str, int]:
     """The env task's chunking arguments (none for single actions)."""
     if args.chunk_size == 1:
@@ -508,6 +535,38 @@ def interval_cell(values: list[float], fmt: str, signed: bool = False) -> str:
     return f"{mean[0]:{spec}} [{lower[0]:{spec}}, {upper[0]:{spec}}]"
 
 
+def with_normalized_scores(runs: list[dict]) -> list[dict]:
+    """
+    Env runs whose env reports no success (MuJoCo), each setting scored by the D4RL-normalised score of its episode
+    returns, 100 (R - R_random) / (R_expert - R_random) with the dataset's reference returns (Table 1's score).
+    Runs that report success are returned unchanged.
+    """
+    import minari
+
+    from sb3_coql.common.evaluation import d4rl_normalized_score
+
+    if not runs or runs[0]["task"] == "bandit" or np.isfinite(runs[0]["results"][0]["success"]):
+        return runs
+    dataset = minari.load_dataset(runs[0]["dataset"])
+    return [
+        {
+            **run,
+            "results": [
+                {**row, "normalized_score": float(np.mean(d4rl_normalized_score(dataset, row["returns"])))}
+                for row in run["results"]
+            ],
+        }
+        for run in runs
+    ]
+
+
+def headline_metric(table: list[dict]) -> tuple[str, str, str]:
+    """The quality a setting is judged by: success where the env reports it, else the D4RL-normalised score."""
+    if "normalized_score" in table[0]:
+        return "normalized_score", "normalised score", ".1f"
+    return "success", "success", ".2f"
+
+
 def aggregate(runs: list[dict]) -> list[dict]:
     """Per setting, over seeds: success, return, their paired differences to unguided CoQL, rows and ms."""
     names = [row["name"] for row in runs[0]["results"]]
@@ -517,7 +576,7 @@ def aggregate(runs: list[dict]) -> list[dict]:
         per_seed = [next(row for row in run["results"] if row["name"] == name) for run in runs]
         base = [next(row for row in run["results"] if row["name"] == baseline) for run in runs]
         entry = {key: per_seed[0][key] for key in ("name", "family", "guidance_scale", "keep_fraction", "n_candidates")}
-        for metric in ("success", "success_argmax", "mean_return"):
+        for metric in ("success", "success_argmax", "normalized_score", "mean_return"):
             if metric not in per_seed[0]:
                 continue
             values = [row[metric] for row in per_seed]
@@ -534,12 +593,13 @@ def markdown_table(task: str, table: list[dict], runs: list[dict]) -> list[str]:
     bandit = task == "bandit"
     # A chunked policy pays its sampling once per chosen chunk, every k actions.
     unit = "chunk" if runs[0].get("chunking") else "action"
+    metric, label, spec = headline_metric(table)
     head = (
         f"| setting | denoiser rows / {unit} | Q~ rows / {unit} | ms / predict | success, stochastic | "
         "success, arg-max | success - unguided |"
         if bandit
-        else f"| setting | denoiser rows / {unit} | Q~ rows / {unit} | ms / predict | success | return | "
-        "success - unguided | return - unguided |"
+        else f"| setting | denoiser rows / {unit} | Q~ rows / {unit} | ms / predict | {label} | return | "
+        f"{label} - unguided | return - unguided |"
     )
     lines = [head, "|---|---:|---:|---:|---|---|---|" + ("" if bandit else "---|")]
     for entry in table:
@@ -549,7 +609,7 @@ def markdown_table(task: str, table: list[dict], runs: list[dict]) -> list[str]:
             str(entry["denoiser_rows"]),
             str(entry["consistent_critic_rows"]),
             f"{np.median(ms):.1f}",
-            interval_cell(entry["success"], ".3f" if bandit else ".2f"),
+            interval_cell(entry[metric], ".3f" if bandit else spec),
         ]
         if bandit:
             cells.append(interval_cell(entry["success_argmax"], ".3f"))
@@ -557,7 +617,7 @@ def markdown_table(task: str, table: list[dict], runs: list[dict]) -> list[str]:
         else:
             cells += [
                 interval_cell(entry["mean_return"], ".1f"),
-                interval_cell(entry["success_diff"], ".2f", signed=True),
+                interval_cell(entry[f"{metric}_diff"], spec, signed=True),
                 interval_cell(entry["mean_return_diff"], ".1f", signed=True),
             ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -630,12 +690,13 @@ def plot(tables: dict[str, list[dict]], cosines: list[dict] | None, titles: dict
             axis.grid(alpha=0.3)
             continue
         labelled = set()
+        metric, label, _ = headline_metric(tables[panel])
         for entry in tables[panel]:
             color, marker = FAMILY_STYLE[entry["family"]]
-            success = np.array(entry["success"], dtype=float)
-            mean, lower, upper, _ = interval_estimates(success[:, None])
+            quality = np.array(entry[metric], dtype=float)
+            mean, lower, upper, _ = interval_estimates(quality[:, None])
             x = float(np.median(entry["ms_median_per_seed"]))
-            label = entry["family"] if entry["family"] not in labelled else None
+            legend = entry["family"] if entry["family"] not in labelled else None
             labelled.add(entry["family"])
             axis.errorbar(
                 x,
@@ -646,7 +707,7 @@ def plot(tables: dict[str, list[dict]], cosines: list[dict] | None, titles: dict
                 markersize=8 if marker == "*" else 6,
                 capsize=3,
                 linestyle="none",
-                label=label,
+                label=legend,
             )
             short = {
                 "baseline": "unguided",
@@ -657,7 +718,7 @@ def plot(tables: dict[str, list[dict]], cosines: list[dict] | None, titles: dict
             axis.annotate(short, (x, mean[0]), textcoords="offset points", xytext=(4, 3), fontsize=6)
         axis.set_xscale("log")
         axis.set_xlabel("ms per predict (one observation, median)")
-        axis.set_ylabel("success rate (stochastic selection)")
+        axis.set_ylabel(f"{label} (stochastic selection)")
         axis.set_title(titles[panel], fontsize=9)
         axis.grid(alpha=0.3)
         axis.legend(fontsize=7, loc="best")
@@ -683,7 +744,7 @@ def write_all(
     for task, runs in runs_by_task.items():
         if not runs:
             continue
-        runs = sorted(runs, key=lambda run: run["seed"])
+        runs = with_normalized_scores(sorted(runs, key=lambda run: run["seed"]))
         table = aggregate(runs)
         tables[task] = table
         first = runs[0]
@@ -822,7 +883,7 @@ def main() -> None:
         for task in args.tasks:
             path = run_path(task, seed)
             if path.exists():
-                runs_by_task[task].append(json.loads(path.read_text()))
+                runs_by_task[task].append(stored_run(path, task, args, budget))
             elif not args.report_only:
                 jobs.append((task, seed, path))
     print(f"{sum(map(len, runs_by_task.values()))} runs finished, {len(jobs)} to run", flush=True)
