@@ -14,7 +14,8 @@ models with the same sampling seed and the same evaluation episodes, so settings
   hyperparameters, fewer gradient steps on the quick budget): success rate and return over evaluation episodes with
   ``deterministic=False`` (the stochastic energy-based selection of the paper). ``--env/--dataset`` picks another
   task, e.g. a MuJoCo dataset of ours (``--tasks env --env Hopper-v5 --dataset sb3coql/hopper/medium-replay-v0``;
-  the dataset must be in the local Minari storage); ``--chunk-size H`` (and ``--n-action-steps k``, default H // 2)
+  the dataset must be in the local Minari storage; an env that reports no success is judged by the D4RL-normalised
+  score of its episodes instead); ``--chunk-size H`` (and ``--n-action-steps k``, default H // 2)
   trains and evaluates chunked policies instead, costs then counted per chosen chunk.
 
 Cost per setting: the denoiser rows evaluated per chosen action and the Q~ rows (guidance gradients and pruning
@@ -31,8 +32,13 @@ running the command again skips the finished ones; ``--report-only`` trains noth
     python benchmarks/guidance.py
     # full budget: the zoo configs' steps, 5 seeds, more episodes and draws
     python benchmarks/guidance.py --full
-    # chunked navigation, the chunked table's budget (10k steps), 5 seeds
-    python benchmarks/guidance.py --tasks env --chunk-size 4 --env-steps 10000 --seeds 0 1 2 3 4
+    # what the README reports (CPU, one torch thread, two processes side by side, wall time per seed):
+    python benchmarks/guidance.py --tasks bandit --seeds 0 1 2 3 4  # 2 min
+    python benchmarks/guidance.py --tasks env --env-steps 10000 --seeds 0 1 2 3 4 \
+        --output benchmarks/results/guidance_10k --figure docs/guidance_10k.png  # 12 min
+    python benchmarks/guidance.py --tasks env --chunk-size 4 --env-steps 10000 --seeds 0 1 2 3 4  # 12 min
+    python benchmarks/guidance.py --tasks env --env Hopper-v5 --dataset sb3coql/hopper/medium-replay-v0 \
+        --env-steps 10000 --seeds 0 1 2  # about 40 min: 1000-step episodes
 """
 
 import argparse
