@@ -38,7 +38,7 @@ running the command again skips the finished ones; ``--report-only`` trains noth
         --output benchmarks/results/guidance_10k --figure docs/guidance_10k.png  # 12 min
     python benchmarks/guidance.py --tasks env --chunk-size 4 --env-steps 10000 --seeds 0 1 2 3 4  # 12 min
     python benchmarks/guidance.py --tasks env --env Hopper-v5 --dataset sb3coql/hopper/medium-replay-v0 \
-        --env-steps 10000 --seeds 0 1 2  # about 40 min: 1000-step episodes
+        --env-steps 10000 --seeds 0 1 2 3  # 36 min: long episodes, IDQL's larger denoiser
 """
 
 import argparse
