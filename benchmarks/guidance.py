@@ -464,12 +464,9 @@ def run_one(task: str, seed: int, budget: dict, args, path: Path) -> dict:
     record = {
         "task": task,
         "seed": seed,
-        "env": BANDIT_ENV if task == "bandit" else args.env,
-        "dataset": BANDIT_DATASET if task == "bandit" else args.dataset,
-        "budget": {key: budget[key] for key in budget if key != "seeds"},
+        **run_identity(task, args, budget),
         "inference_steps": steps,
         "pruning_step": max(steps // 2, 1),
-        "chunking": chunking_of(args) if task != "bandit" else {},
         **info,
         "evaluation_seconds": round(evaluation_seconds, 1),
         "results": results,
@@ -488,6 +485,16 @@ def run_one(task: str, seed: int, budget: dict, args, path: Path) -> dict:
     return record
 
 
+def run_identity(task: str, args, budget: dict[str, Any]) -> dict[str, Any]:
+    """What a run was trained and evaluated on: recorded in its JSON, and checked before a stored run is reused."""
+    return {
+        "env": BANDIT_ENV if task == "bandit" else args.env,
+        "dataset": BANDIT_DATASET if task == "bandit" else args.dataset,
+        "budget": {key: budget[key] for key in budget if key != "seeds"},
+        "chunking": chunking_of(args) if task != "bandit" else {},
+    }
+
+
 def stored_run(path: Path, task: str, args, budget: dict[str, Any]) -> dict[str, Any]:
     """
     A finished run, reused only if it was trained on the data, chunking and budget asked for now.
@@ -496,16 +503,12 @@ def stored_run(path: Path, task: str, args, budget: dict[str, Any]) -> dict[str,
         reporting it under the new request
     """
     run = json.loads(path.read_text())
-    requested = {
-        "env": BANDIT_ENV if task == "bandit" else args.env,
-        "dataset": BANDIT_DATASET if task == "bandit" else args.dataset,
-        "chunking": chunking_of(args) if task != "bandit" else {},
-        "budget": {key: budget[key] for key in budget if key != "seeds"},
-    }
+    # Runs from before chunking was recorded were single-action runs.
+    stored = {"chunking": {}, **run}
     differences = [
-        f"{key} {run.get(key, {} if key == 'chunking' else None)!r} (asked: {value!r})"
-        for key, value in requested.items()
-        if run.get(key, {} if key == "chunking" else None) != value
+        f"{key} {stored.get(key)!r} (asked: {value!r})"
+        for key, value in run_identity(task, args, budget).items()
+        if stored.get(key) != value
     ]
     if differences:
         raise ValueError(
