@@ -8,7 +8,11 @@ Tables (``--table``):
 - ``chunked``: the paper's Tables 2-3, action chunks (``--chunk-size`` H = 4, ``--n-action-steps`` k = 2): BC
   (DiffusionBC), IDQL, CoQL without the consistent critic and CoQL;
 - ``chunk-sweep``: CoQL and IDQL with H in (1, 2, 4, 8), k = max(1, H // 2), on one dataset (``--datasets``,
-  default ``navigation/noisy-v1``), so that the chunk size is chosen from evidence.
+  default ``navigation/noisy-v1``), so that the chunk size is chosen from evidence;
+- ``eta-sweep``: DiffusionQL and EDP with their Q-loss weight eta at the zoo value (the single table's rows) and at
+  0.05 and 0.2, single actions, on one dataset (default ``navigation/opt-v1``). Their authors choose eta per dataset
+  (Diffusion-QL's table: 0.005 for Kitchen, 1 for locomotion), and nav-opt has one action per state, so nothing in
+  the data bounds the Q-gradient the actor follows.
 
 Protocol, the same for every run (one function, :func:`train_and_evaluate`, trains every run of every table):
 
@@ -37,6 +41,7 @@ present (a missing cell shows as an en dash).
     python benchmarks/navigation_tables.py --table single                 # quick budget, every core
     python benchmarks/navigation_tables.py --table chunked
     python benchmarks/navigation_tables.py --table chunk-sweep
+    python benchmarks/navigation_tables.py --table eta-sweep
     python benchmarks/navigation_tables.py --table single --full          # the full budget
     python benchmarks/navigation_tables.py --table single --report-only   # tables + figure from the runs present
 
@@ -76,12 +81,15 @@ from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now,
 ENV_ID = "sb3_coql/Navigation-v0"
 DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
 SWEEP_DATASET = "navigation/noisy-v1"
+ETA_SWEEP_DATASET = "navigation/opt-v1"
 # The best return any policy can reach from the start (26 steps at the action box's full speed, the last one onto
 # the goal): nav-opt's demonstrations, proven minimal in tests/test_navigation.py.
 OPTIMAL_RETURN = optimal_return()
 NAVIGATION_RESULTS = RESULTS / "navigation"
-TABLES = ("single", "chunked", "chunk-sweep")
+TABLES = ("single", "chunked", "chunk-sweep", "eta-sweep")
 SWEEP_CHUNK_SIZES = (1, 2, 4, 8)
+# The eta sweep's values besides each algorithm's zoo value: a BC-dominated and an intermediate weight.
+SWEEP_ETAS = (0.05, 0.2)
 # The tables' mark for a cell without a finished run (an en dash).
 MISSING = "\u2013"
 CONFIDENCE = 0.95
@@ -186,6 +194,8 @@ SINGLE = (
     Variant("IQL", "iql"),
     *FILTERED_BC,
 )
+# The Q-gradient methods, whose Q-loss weight the eta sweep varies.
+Q_GRADIENT = tuple(variant for variant in SINGLE if variant.algo in ("diffusion_ql", "edp"))
 # The paper's order and names (Tables 2-3).
 CHUNKED = (Variant("BC", "diffusion_bc"), *FILTERED_BC, IDQL, COQL_NO_CONSISTENT_CRITIC, COQL)
 
@@ -195,16 +205,29 @@ def sweep_n_action_steps(chunk_size: int) -> int:
     return max(1, chunk_size // 2)
 
 
+def zoo_value(algo: str, name: str) -> Any:
+    """A hyperparameter as a navigation run gets it: the zoo config's Navigation-v0 entry, else the class default."""
+    from sb3_coql import ALGORITHMS
+
+    arguments = run_arguments({"algo": algo, "dataset": DATASETS[0], "arguments": {}, "chunk_size": 1, "steps": 0})
+    return arguments.get(name, inspect.signature(ALGORITHMS[algo]).parameters[name].default)
+
+
 def table_variants(
-    table: str, chunk_size: int = 4, n_action_steps: int = 2, chunk_sizes: Sequence[int] = SWEEP_CHUNK_SIZES
+    table: str,
+    chunk_size: int = 4,
+    n_action_steps: int = 2,
+    chunk_sizes: Sequence[int] = SWEEP_CHUNK_SIZES,
+    etas: Sequence[float] = SWEEP_ETAS,
 ) -> list[Variant]:
     """
     The rows of one table.
 
-    :param table: "single", "chunked" or "chunk-sweep"
+    :param table: "single", "chunked", "chunk-sweep" or "eta-sweep"
     :param chunk_size: H of the chunked table
     :param n_action_steps: k of the chunked table
     :param chunk_sizes: the H values of the sweep
+    :param etas: the eta values of the eta sweep, besides each algorithm's zoo value
     """
     if table == "single":
         return list(SINGLE)
@@ -220,6 +243,16 @@ def table_variants(
             )
             for variant in (COQL, IDQL)
             for size in chunk_sizes
+        ]
+    if table == "eta-sweep":
+        # The zoo value's row is the single table's run itself (same key, so it is reused, not trained again).
+        return [
+            row
+            for variant in Q_GRADIENT
+            for row in (
+                replace(variant, label=f"{variant.label}, eta = {zoo_value(variant.algo, 'eta'):g} (zoo)"),
+                *(replace(variant, label=f"{variant.label}, eta = {eta:g}", arguments={"eta": eta}) for eta in etas),
+            )
         ]
     raise ValueError(f"Unknown table {table!r}: choose one of {list(TABLES)}")
 
@@ -1082,7 +1115,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help=f"default {list(SEEDS)}")
     parser.add_argument(
         "--datasets", nargs="+", default=None,
-        help=f"default: the four v1 datasets ({SWEEP_DATASET} for chunk-sweep)",
+        help=f"default: the four v1 datasets ({SWEEP_DATASET} for chunk-sweep, {ETA_SWEEP_DATASET} for eta-sweep)",
     )
     parser.add_argument(
         "--only", nargs="+", default=None,
@@ -1091,6 +1124,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--chunk-size", type=int, default=4, help="H of the chunked table")
     parser.add_argument("--n-action-steps", type=int, default=2, help="k of the chunked table")
     parser.add_argument("--chunk-sizes", type=int, nargs="+", default=list(SWEEP_CHUNK_SIZES), help="H of the sweep")
+    parser.add_argument(
+        "--etas", type=float, nargs="+", default=list(SWEEP_ETAS), help="eta of the eta sweep, besides the zoo value"
+    )
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel training processes")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--runs-dir", default=None, help="a JSON per run (default: results/navigation/<table>/runs)")
@@ -1103,13 +1139,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     budget = resolve_budget(args)
-    variants = table_variants(args.table, args.chunk_size, args.n_action_steps, args.chunk_sizes)
+    variants = table_variants(args.table, args.chunk_size, args.n_action_steps, args.chunk_sizes, args.etas)
     if args.only:
         unknown = set(args.only) - {variant.label for variant in variants}
         if unknown:
             rows = [variant.label for variant in variants]
             parser.error(f"--only {sorted(unknown)}: not rows of the {args.table} table, whose rows are {rows}")
-    datasets = args.datasets or ([SWEEP_DATASET] if args.table == "chunk-sweep" else list(DATASETS))
+    one_dataset = {"chunk-sweep": SWEEP_DATASET, "eta-sweep": ETA_SWEEP_DATASET}
+    datasets = args.datasets or ([one_dataset[args.table]] if args.table in one_dataset else list(DATASETS))
     default_runs_dir = NAVIGATION_RESULTS / args.table / "runs"
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_dir
     output = Path(args.output) if args.output else NAVIGATION_RESULTS / args.table

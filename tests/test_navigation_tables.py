@@ -44,6 +44,29 @@ def write_run(folder: Path, run: dict) -> Path:
     return path
 
 
+def test_eta_sweep_reuses_the_single_tables_zoo_rows_and_trains_only_the_other_etas(tmp_path):
+    variants = tables.table_variants("eta-sweep", etas=(0.05,))
+    zoo_rows = [variant for variant in variants if variant.label.endswith("(zoo)")]
+    # The zoo rows are the single table's DiffusionQL and EDP runs under another label, with the zoo's eta in it.
+    assert [variant.label for variant in zoo_rows] == ["DiffusionQL, eta = 1 (zoo)", "EDP, eta = 2 (zoo)"]
+    single = {variant.key: variant for variant in tables.table_variants("single")}
+    for variant in zoo_rows:
+        assert single[variant.key].arguments == variant.arguments == {}
+    swept = [variant for variant in variants if variant not in zoo_rows]
+    assert [(variant.algo, variant.arguments) for variant in swept] == [
+        ("diffusion_ql", {"eta": 0.05}), ("edp", {"eta": 0.05})
+    ]
+    spec = tables.run_spec(swept[0], DATASET, 0, BUDGET)
+    assert tables.run_arguments(spec)["eta"] == 0.05
+
+    single_runs, runs_dir = tmp_path / "single" / "runs", tmp_path / "eta" / "runs"
+    write_run(single_runs, finished_run(single["diffusion_ql"], 0, 0.0, -106.0))
+    jobs, finished = tables.plan_runs(variants, [DATASET], BUDGET, runs_dir, [single_runs])
+    assert [(run["variant"], run["seed"]) for run in finished] == [("diffusion_ql", 0)]
+    assert len(jobs) == len(variants) * len(BUDGET.seeds) - 1
+    assert ("diffusion_ql__eta-0.05", 0) in {(job["key"], job["spec"]["seed"]) for job in jobs}
+
+
 def test_resume_skips_finished_runs_reuses_identical_ones_and_refuses_other_settings(tmp_path):
     runs_dir, other_table = tmp_path / "runs", tmp_path / "other" / "runs"
     variants = tables.table_variants("chunk-sweep", chunk_sizes=(1, 4))
