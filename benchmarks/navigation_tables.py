@@ -33,7 +33,8 @@ Protocol, the same for every run (one function, :func:`train_and_evaluate`, trai
 
 Resumable: every run writes ``<runs-dir>/<configuration>__<dataset>__H<H>_k<k>__seed<seed>__<budget>.json``
 (atomically) as soon as it finishes; running the same command again skips the runs already there. A run with the
-same settings finished for another table (CoQL and IDQL on navigation/noisy-v1 at H = 1 or H = 4, k = 2) is copied
+same settings finished for another table (CoQL and IDQL on navigation/noisy-v1 at H = 1 or H = 4, k = 2;
+DiffusionQL and EDP at the zoo eta on navigation/opt-v1) is copied
 from that table's runs instead of trained again. ``--workers`` trains runs in parallel spawned processes, one torch
 thread each, seed by seed. ``--report-only`` trains nothing and writes the tables and the figure from the run files
 present (a missing cell shows as an en dash).
