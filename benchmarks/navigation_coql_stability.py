@@ -39,6 +39,7 @@ from navigation_tables import (
     QUICK,
     Variant,
     interval_estimate,
+    probability_of_improvement,
     run_name,
     run_spec,
     short_name,
@@ -149,6 +150,37 @@ def summary(runs: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def improvement_over_reference(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]]) -> list[str]:
+    """
+    rliable's P(variant > reference) per dataset and metric (final, stochastic selection), against the first of the
+    references (the chunked table's CoQL as the zoo config trains it), for every variant with at least two seeds.
+    """
+    reference_label = next(iter(CHUNKED_REFERENCES))
+    reference = [run for run in references if run["configuration"] == reference_label]
+    lines = [
+        f"**P(variant > {reference_label})**, rliable's probability of improvement [95% bootstrap interval], "
+        "final, stochastic selection, success / return:",
+        "",
+        "| variant | dataset | P, success | P, return |",
+        "|---|---|---|---|",
+    ]
+    for label in dict.fromkeys(run["configuration"] for run in runs):
+        for dataset in DATASETS:
+            cell = [run for run in runs if run["configuration"] == label and run["dataset"] == dataset]
+            base = [run for run in reference if run["dataset"] == dataset]
+            if len(cell) < 2 or len(base) < 2:
+                continue
+            texts = []
+            for metric in ("success_rate", "mean_return"):
+                point, lower, upper = probability_of_improvement(
+                    [run["final"]["stochastic"][metric] for run in cell],
+                    [run["final"]["stochastic"][metric] for run in base],
+                )
+                texts.append(f"{point:.2f} [{lower:.2f}, {upper:.2f}]")
+            lines.append(f"| {label} | {short_name(dataset)} | {texts[0]} | {texts[1]} |")
+    return lines
+
+
 def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] = ()) -> list[str]:
     """Per variant and seed: the curve's success and, beside it, the weights' statistics at each evaluation."""
     lines = [
@@ -163,6 +195,8 @@ def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] 
         "\"chunked table\" rows are that table's CoQL runs, trained by the same function without the probe):",
         "",
         *summary([*references, *runs]),
+        "",
+        *improvement_over_reference(runs, references),
         "",
     ]
     for run in runs:

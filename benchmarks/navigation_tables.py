@@ -206,12 +206,14 @@ def sweep_n_action_steps(chunk_size: int) -> int:
     return max(1, chunk_size // 2)
 
 
-def zoo_value(algo: str, name: str) -> Any:
-    """A hyperparameter as a navigation run gets it: the zoo config's Navigation-v0 entry, else the class default."""
+def zoo_value(algo: str, name: str, dataset: str = ETA_SWEEP_DATASET) -> Any:
+    """A hyperparameter as a navigation run on ``dataset`` gets it: the zoo config's Navigation-v0 entry (with its
+    ``per_dataset`` values), else the class default."""
     from sb3_coql import ALGORITHMS
+    from sb3_coql.common.hyperparameters import load_hyperparameters
 
-    arguments = run_arguments({"algo": algo, "dataset": DATASETS[0], "arguments": {}, "chunk_size": 1, "steps": 0})
-    return arguments.get(name, inspect.signature(ALGORITHMS[algo]).parameters[name].default)
+    _, hyperparameters = load_hyperparameters(algo, ENV_ID, dataset=dataset)
+    return hyperparameters.get(name, inspect.signature(ALGORITHMS[algo]).parameters[name].default)
 
 
 def table_variants(

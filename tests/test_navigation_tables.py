@@ -225,3 +225,21 @@ def test_the_zoo_entrys_fine_tuning_settings_neither_enter_nor_invalidate_an_off
     arguments = tables.run_arguments(tables.run_spec(coql, DATASET, 0, BUDGET))
     # So the tables' runs trained before the entry had it are not stale: their recorded arguments are these.
     assert "online_actor_learning_rate" not in arguments and arguments["learning_rate"] == zoo["learning_rate"]
+
+
+def test_stability_report_gives_p_of_improvement_against_the_chunked_reference():
+    stability = load_benchmark("navigation_coql_stability")
+    reference_label = next(iter(stability.CHUNKED_REFERENCES))
+
+    def run(label, seed, success, mean_return):
+        final = {"success_rate": success, "mean_return": mean_return}
+        return {"configuration": label, "dataset": DATASET, "seed": seed, "final": {"stochastic": final}}
+
+    references = [run(reference_label, seed, 0.5, -60.0 - seed) for seed in range(3)]
+    better = [run("better", seed, 0.9, -30.0 - seed) for seed in range(3)]
+    single_seed = [run("one seed", 0, 1.0, -25.0)]
+    lines = stability.improvement_over_reference([*better, *single_seed], references)
+    rows = [line for line in lines if line.startswith("| better")]
+    assert rows == ["| better | nav-noisy | 1.00 [1.00, 1.00] | 1.00 [1.00, 1.00] |"]
+    # One seed has no interval: no row rather than a P without one.
+    assert not any(line.startswith("| one seed") for line in lines)
