@@ -9,10 +9,11 @@ Tables (``--table``):
   (DiffusionBC), IDQL, CoQL without the consistent critic and CoQL;
 - ``chunk-sweep``: CoQL and IDQL with H in (1, 2, 4, 8), k = max(1, H // 2), on one dataset (``--datasets``,
   default ``navigation/noisy-v1``), so that the chunk size is chosen from evidence;
-- ``eta-sweep``: DiffusionQL and EDP with their Q-loss weight eta at the zoo value (the single table's rows) and at
-  0.05 and 0.2, single actions, on one dataset (default ``navigation/opt-v1``). Their authors choose eta per dataset
-  (Diffusion-QL's table: 0.005 for Kitchen, 1 for locomotion), and nav-opt has one action per state, so nothing in
-  the data bounds the Q-gradient the actor follows.
+- ``eta-sweep``: DiffusionQL and EDP with their Q-loss weight eta at the class default (1 and 2, their authors'
+  locomotion values) and at 0.05 and 0.2, single actions, on every dataset, on one tuning seed (0). Their authors
+  choose eta per dataset (Diffusion-QL's table: 0.005 for Kitchen, 1 for locomotion), and where the data has one
+  action per state (nav-opt) nothing in it bounds the Q-gradient the actor follows. The report names the best eta
+  per dataset beside the zoo config's (``per_dataset``), which the single table trains with on its five seeds.
 
 Protocol, the same for every run (one function, :func:`train_and_evaluate`, trains every run of every table):
 
@@ -33,11 +34,11 @@ Protocol, the same for every run (one function, :func:`train_and_evaluate`, trai
 
 Resumable: every run writes ``<runs-dir>/<configuration>__<dataset>__H<H>_k<k>__seed<seed>__<budget>.json``
 (atomically) as soon as it finishes; running the same command again skips the runs already there. A run with the
-same settings finished for another table (CoQL and IDQL on navigation/noisy-v1 at H = 1 or H = 4, k = 2;
-DiffusionQL and EDP at the zoo eta on navigation/opt-v1) is copied
-from that table's runs instead of trained again. ``--workers`` trains runs in parallel spawned processes, one torch
-thread each, seed by seed. ``--report-only`` trains nothing and writes the tables and the figure from the run files
-present (a missing cell shows as an en dash).
+same training finished for another table or another row (CoQL and IDQL on navigation/noisy-v1 at H = 1 or H = 4,
+k = 2; DiffusionQL and EDP at the eta the zoo config gives a dataset: the same algorithm, dataset, chunking, seed,
+budget and resolved constructor arguments) is copied under this row's name instead of trained again.
+``--workers`` trains runs in parallel spawned processes, one torch thread each, seed by seed. ``--report-only`` trains
+nothing and writes the tables and the figure from the run files present (a missing cell shows as an en dash).
 
     python benchmarks/navigation_tables.py --table single                 # quick budget, every core
     python benchmarks/navigation_tables.py --table chunked
@@ -82,7 +83,9 @@ from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now,
 ENV_ID = "sb3_coql/Navigation-v0"
 DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
 SWEEP_DATASET = "navigation/noisy-v1"
-ETA_SWEEP_DATASET = "navigation/opt-v1"
+# The eta sweep tunes on one seed, on every dataset (as Diffusion-QL's authors tune eta per dataset); the single
+# table then reports the chosen eta on its five seeds, the tuning seed among them.
+ETA_SWEEP_SEEDS = (0,)
 # The best return any policy can reach from the start (26 steps at the action box's full speed, the last one onto
 # the goal): nav-opt's demonstrations, proven minimal in tests/test_navigation.py.
 OPTIMAL_RETURN = optimal_return()
@@ -206,14 +209,25 @@ def sweep_n_action_steps(chunk_size: int) -> int:
     return max(1, chunk_size // 2)
 
 
-def zoo_value(algo: str, name: str, dataset: str = ETA_SWEEP_DATASET) -> Any:
+def algorithm_class(algo: str) -> type:
+    from sb3_coql import ALGORITHMS
+
+    return ALGORITHMS[algo]
+
+
+def class_default(algo: str, name: str) -> Any:
+    """The default of the algorithm's constructor argument ``name`` (DiffusionQL's eta 1, EDP's 2: their authors'
+    locomotion values)."""
+    return inspect.signature(algorithm_class(algo)).parameters[name].default
+
+
+def zoo_value(algo: str, name: str, dataset: str) -> Any:
     """A hyperparameter as a navigation run on ``dataset`` gets it: the zoo config's Navigation-v0 entry (with its
     ``per_dataset`` values), else the class default."""
-    from sb3_coql import ALGORITHMS
     from sb3_coql.common.hyperparameters import load_hyperparameters
 
     _, hyperparameters = load_hyperparameters(algo, ENV_ID, dataset=dataset)
-    return hyperparameters.get(name, inspect.signature(ALGORITHMS[algo]).parameters[name].default)
+    return hyperparameters.get(name, class_default(algo, name))
 
 
 def table_variants(
@@ -248,14 +262,12 @@ def table_variants(
             for size in chunk_sizes
         ]
     if table == "eta-sweep":
-        # The zoo value's row is the single table's run itself (same key, so it is reused, not trained again).
+        # Each eta given explicitly, so a row means one eta on every dataset; the single table's runs at the same eta
+        # (the class default, or a per_dataset value of the zoo config) are the same runs and are reused.
         return [
-            row
+            replace(variant, label=f"{variant.label}, eta = {eta:g}{note}", arguments={"eta": eta})
             for variant in Q_GRADIENT
-            for row in (
-                replace(variant, label=f"{variant.label}, eta = {zoo_value(variant.algo, 'eta'):g} (zoo)"),
-                *(replace(variant, label=f"{variant.label}, eta = {eta:g}", arguments={"eta": eta}) for eta in etas),
-            )
+            for eta, note in ((class_default(variant.algo, "eta"), " (default)"), *((eta, "") for eta in etas))
         ]
     raise ValueError(f"Unknown table {table!r}: choose one of {list(TABLES)}")
 
@@ -456,8 +468,9 @@ def plan_runs(
 ) -> tuple[list[dict], list[dict]]:
     """
     The jobs still to train and the runs already finished, seed by seed (so that a budget cut short still has every
-    configuration on the same seeds), the slowest configurations of each seed first. A run finished in one of
-    ``reuse_dirs`` with the same spec is copied into ``runs_dir`` instead of trained again.
+    configuration on the same seeds), the slowest configurations of each seed first. A run that trained the same
+    thing (``same_training``), finished for another table (``reuse_dirs``) or for another row of this one, is copied
+    into ``runs_dir`` under this row's name instead of trained again.
 
     :param allow_stale: count runs trained with hyperparameters the zoo config no longer gives (``--report-only``
         on a folder of archived runs), with a warning, instead of refusing them
@@ -491,10 +504,13 @@ def plan_runs(
                         )
                     finished.append(run)
                     continue
-                reused = reusable_run(name, spec, reuse_dirs)
+                reused = reusable_run(name, spec, [*reuse_dirs, runs_dir])
                 if reused is not None:
-                    run = json.loads(reused.read_text())
-                    run["reused_from"] = str(reused.relative_to(REPO) if reused.is_relative_to(REPO) else reused)
+                    run = reused_as(json.loads(reused.read_text()), variant, name, spec)
+                    # The run's first home, where a chain of copies began.
+                    run.setdefault(
+                        "reused_from", str(reused.relative_to(REPO) if reused.is_relative_to(REPO) else reused)
+                    )
                     atomic_write_text(path, json.dumps(run, indent=2) + "\n")
                     finished.append(run)
                     continue
@@ -507,9 +523,24 @@ def plan_runs(
     return jobs, finished
 
 
+def reused_as(run: dict[str, Any], variant: Variant, name: str, spec: dict[str, Any]) -> dict[str, Any]:
+    """A finished run relabelled as the row ``variant`` of this table (``same_training`` holds), its training
+    record unchanged."""
+    return {
+        **run, **spec, "name": name, "configuration": variant.label, "variant": variant.key, "spec": spec,
+    }
+
+
 def stale_arguments(run: dict[str, Any], spec: dict[str, Any]) -> str:
-    """What differs between the arguments ``run`` was trained with and those its spec resolves to today."""
-    return different_settings(run.get("hyperparameters", {}), recorded_arguments(run_arguments(spec)))
+    """What differs between the arguments ``run`` was trained with and those ``spec`` resolves to today."""
+    found, wanted = run.get("hyperparameters", {}), recorded_arguments(run_arguments(spec))
+    # An argument one side leaves to the class default and the other gives as that default is the same setting.
+    parameters = inspect.signature(algorithm_class(spec["algo"])).parameters
+    defaults = {
+        name: recorded_arguments({name: parameters[name].default})[name]
+        for name in {*found, *wanted} if name in parameters
+    }
+    return different_settings({**defaults, **found}, {**defaults, **wanted})
 
 
 def different_settings(found: dict[str, Any], wanted: dict[str, Any]) -> str:
@@ -519,13 +550,26 @@ def different_settings(found: dict[str, Any], wanted: dict[str, Any]) -> str:
     return ", ".join(f"{key} {found.get(key)!r} instead of {wanted.get(key)!r}" for key in changed)
 
 
-def reusable_run(name: str, spec: dict[str, Any], reuse_dirs: Sequence[Path]) -> Path | None:
-    """The first finished run named ``name`` in ``reuse_dirs`` with exactly this spec, if any."""
-    for folder in reuse_dirs:
-        candidate = folder / name
-        if candidate.is_file():
-            run = json.loads(candidate.read_text())
-            if run.get("spec") == spec and not stale_arguments(run, spec):
+def same_training(run: dict[str, Any], spec: dict[str, Any]) -> bool:
+    """Whether ``run`` trained what ``spec`` asks for: the same algorithm, dataset, chunking, seed and budget, and
+    the same constructor arguments once the zoo config is applied (an eta given by a table's row and the same eta
+    given by the zoo config's ``per_dataset`` entry are one run)."""
+    found = run.get("spec", {})
+    if {k: v for k, v in found.items() if k != "arguments"} != {k: v for k, v in spec.items() if k != "arguments"}:
+        return False
+    return not stale_arguments(run, spec)
+
+
+def reusable_run(name: str, spec: dict[str, Any], folders: Sequence[Path]) -> Path | None:
+    """A finished run in ``folders`` (another table's, or this one's under another configuration's name) that
+    trained what ``spec`` asks for: the file named ``name`` first, then any run of the algorithm on the same
+    dataset, chunking, seed and budget."""
+    suffix = name[name.index(f"__{spec['dataset'].replace('/', '_')}__"):]
+    for folder in folders:
+        same_cell = (path for path in sorted(folder.glob(f"{spec['algo']}__*")) if path.name.endswith(suffix))
+        candidates = [folder / name, *same_cell]
+        for candidate in candidates:
+            if candidate.is_file() and same_training(json.loads(candidate.read_text()), spec):
                 return candidate
     return None
 
@@ -918,9 +962,60 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             "",
             *late_change_table(cells, variants, datasets, "success_rate"),
         ]
+    if report["table"] == "eta-sweep":
+        lines += [
+            "",
+            "**Chosen eta per dataset** (the sweep's eta with the highest final success, stochastic selection, "
+            "mean return breaking ties; the zoo config's `per_dataset` entry is what the single table trains with)",
+            "",
+            *eta_choice_lines(eta_choices(cells, variants, datasets)),
+        ]
     lines += ["", "**Cost per run** (one torch thread)", "", *cost_lines(runs, variants, datasets)]
     shown = figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure
     lines += ["", f"Figure: `{shown}`"]
+    return lines
+
+
+def eta_choices(cells: dict, variants: Sequence[Variant], datasets: Sequence[str]) -> list[dict[str, Any]]:
+    """Per Q-gradient algorithm and dataset: the swept eta with the highest final stochastic success (mean
+    return breaking ties) among the rows with results, against the eta the zoo config gives that dataset."""
+
+    def score(variant: Variant, dataset: str) -> tuple[float, float] | None:
+        cell = cells[variant.label][dataset]
+        success, mean_return = cell["stochastic_success_rate"], cell["stochastic_mean_return"]
+        return None if success is None else (success["mean"], mean_return["mean"])
+
+    choices = []
+    for algo in dict.fromkeys(variant.algo for variant in variants):
+        rows = [variant for variant in variants if variant.algo == algo]
+        for dataset in datasets:
+            scored = [(score(variant, dataset), variant) for variant in rows]
+            scored = [(value, variant) for value, variant in scored if value is not None]
+            best = max(scored, key=lambda pair: pair[0]) if scored else None
+            choices.append(
+                {
+                    "algo": algo,
+                    "label": rows[0].label.split(",")[0],
+                    "dataset": dataset,
+                    "n_seeds": len(cells[best[1].label][dataset]["seeds"]) if best else 0,
+                    "etas_tried": len(scored),
+                    "etas_swept": len(rows),
+                    "best_eta": best[1].arguments["eta"] if best else None,
+                    "zoo_eta": zoo_value(algo, "eta", dataset),
+                }
+            )
+    return choices
+
+
+def eta_choice_lines(choices: Sequence[dict[str, Any]]) -> list[str]:
+    lines = ["| algorithm | dataset | best eta (seeds; etas with results) | zoo config's eta |", "|---|---|---|---|"]
+    for choice in choices:
+        best = MISSING if choice["best_eta"] is None else (
+            f"{choice['best_eta']:g} ({choice['n_seeds']}; {choice['etas_tried']} of {choice['etas_swept']})"
+        )
+        differs = choice["best_eta"] is not None and choice["best_eta"] != choice["zoo_eta"]
+        zoo = f"{choice['zoo_eta']:g}" + (" (differs from the sweep's best)" if differs else "")
+        lines.append(f"| {choice['label']} | {short_name(choice['dataset'])} | {best} | {zoo} |")
     return lines
 
 
@@ -1102,6 +1197,8 @@ def resolve_budget(args: argparse.Namespace) -> Budget:
         budget = replace(budget, name="custom", **changes)
     if args.seeds is not None:
         budget = replace(budget, seeds=tuple(args.seeds))
+    elif args.table == "eta-sweep":
+        budget = replace(budget, seeds=ETA_SWEEP_SEEDS)
     return budget
 
 
@@ -1115,10 +1212,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-freq", type=int, default=None, help="gradient steps between the curve's evaluations")
     parser.add_argument("--n-eval-episodes", type=int, default=None, help="episodes per evaluation of the curve")
     parser.add_argument("--n-final-episodes", type=int, default=None, help="episodes of each final evaluation")
-    parser.add_argument("--seeds", type=int, nargs="+", default=None, help=f"default {list(SEEDS)}")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=None,
+        help=f"default {list(SEEDS)} ({list(ETA_SWEEP_SEEDS)} for eta-sweep, a tuning sweep)",
+    )
     parser.add_argument(
         "--datasets", nargs="+", default=None,
-        help=f"default: the four v1 datasets ({SWEEP_DATASET} for chunk-sweep, {ETA_SWEEP_DATASET} for eta-sweep)",
+        help=f"default: the four v1 datasets ({SWEEP_DATASET} for chunk-sweep)",
     )
     parser.add_argument(
         "--only", nargs="+", default=None,
@@ -1128,7 +1228,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--n-action-steps", type=int, default=2, help="k of the chunked table")
     parser.add_argument("--chunk-sizes", type=int, nargs="+", default=list(SWEEP_CHUNK_SIZES), help="H of the sweep")
     parser.add_argument(
-        "--etas", type=float, nargs="+", default=list(SWEEP_ETAS), help="eta of the eta sweep, besides the zoo value"
+        "--etas", type=float, nargs="+", default=list(SWEEP_ETAS),
+        help="eta of the eta sweep, besides the class default",
     )
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel training processes")
     parser.add_argument("--device", default="auto")
@@ -1148,8 +1249,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         if unknown:
             rows = [variant.label for variant in variants]
             parser.error(f"--only {sorted(unknown)}: not rows of the {args.table} table, whose rows are {rows}")
-    one_dataset = {"chunk-sweep": SWEEP_DATASET, "eta-sweep": ETA_SWEEP_DATASET}
-    datasets = args.datasets or ([one_dataset[args.table]] if args.table in one_dataset else list(DATASETS))
+    datasets = args.datasets or ([SWEEP_DATASET] if args.table == "chunk-sweep" else list(DATASETS))
     default_runs_dir = NAVIGATION_RESULTS / args.table / "runs"
     runs_dir = Path(args.runs_dir) if args.runs_dir else default_runs_dir
     output = Path(args.output) if args.output else NAVIGATION_RESULTS / args.table

@@ -44,27 +44,66 @@ def write_run(folder: Path, run: dict) -> Path:
     return path
 
 
-def test_eta_sweep_reuses_the_single_tables_zoo_rows_and_trains_only_the_other_etas(tmp_path):
+def test_eta_sweep_reuses_the_single_tables_runs_at_the_same_eta_under_its_own_names(tmp_path, monkeypatch):
     variants = tables.table_variants("eta-sweep", etas=(0.05,))
-    zoo_rows = [variant for variant in variants if variant.label.endswith("(zoo)")]
-    # The zoo rows are the single table's DiffusionQL and EDP runs under another label, with the zoo's eta in it.
-    assert [variant.label for variant in zoo_rows] == ["DiffusionQL, eta = 1 (zoo)", "EDP, eta = 2 (zoo)"]
-    single = {variant.key: variant for variant in tables.table_variants("single")}
-    for variant in zoo_rows:
-        assert single[variant.key].arguments == variant.arguments == {}
-    swept = [variant for variant in variants if variant not in zoo_rows]
-    assert [(variant.algo, variant.arguments) for variant in swept] == [
-        ("diffusion_ql", {"eta": 0.05}), ("edp", {"eta": 0.05})
+    assert [(variant.label, variant.arguments) for variant in variants] == [
+        ("DiffusionQL, eta = 1 (default)", {"eta": 1.0}),
+        ("DiffusionQL, eta = 0.05", {"eta": 0.05}),
+        ("EDP, eta = 2 (default)", {"eta": 2.0}),
+        ("EDP, eta = 0.05", {"eta": 0.05}),
     ]
-    spec = tables.run_spec(swept[0], DATASET, 0, BUDGET)
-    assert tables.run_arguments(spec)["eta"] == 0.05
-
+    assert tables.run_arguments(tables.run_spec(variants[1], DATASET, 0, BUDGET))["eta"] == 0.05
+    single = {variant.key: variant for variant in tables.table_variants("single")}
     single_runs, runs_dir = tmp_path / "single" / "runs", tmp_path / "eta" / "runs"
+    # The single table's DiffusionQL trains at the zoo's eta for the dataset (here the class default, 1)...
     write_run(single_runs, finished_run(single["diffusion_ql"], 0, 0.0, -106.0))
     jobs, finished = tables.plan_runs(variants, [DATASET], BUDGET, runs_dir, [single_runs])
-    assert [(run["variant"], run["seed"]) for run in finished] == [("diffusion_ql", 0)]
+    # ... so it is the sweep's eta = 1 run, copied under the sweep's name and labels, its scores unchanged.
+    assert [(run["configuration"], run["seed"], run["final"]["stochastic"]["mean_return"]) for run in finished] == [
+        ("DiffusionQL, eta = 1 (default)", 0, -106.0)
+    ]
+    copied = runs_dir / tables.run_name(variants[0], DATASET, 0, BUDGET.name)
+    assert json.loads(copied.read_text())["spec"]["arguments"] == {"eta": 1.0}
     assert len(jobs) == len(variants) * len(BUDGET.seeds) - 1
-    assert ("diffusion_ql__eta-0.05", 0) in {(job["key"], job["spec"]["seed"]) for job in jobs}
+    # The copy resumes as this table's own run (its spec is this row's), and nothing else changed.
+    jobs_again, finished_again = tables.plan_runs(variants, [DATASET], BUDGET, runs_dir, [single_runs])
+    assert len(finished_again) == 1 and len(jobs_again) == len(jobs)
+
+    # Once the zoo config gives this dataset eta 0.05, the single table's DiffusionQL is the sweep's 0.05 run.
+    write_run(runs_dir, finished_run(variants[1], 1, 0.9, -30.0))
+    real_run_arguments = tables.run_arguments
+
+    def zoo_with_small_eta(spec):
+        arguments = real_run_arguments(spec)
+        if spec["algo"] == "diffusion_ql" and "eta" not in spec["arguments"]:
+            arguments["eta"] = 0.05
+        return arguments
+
+    monkeypatch.setattr(tables, "run_arguments", zoo_with_small_eta)
+    jobs, finished = tables.plan_runs([single["diffusion_ql"]], [DATASET], BUDGET, tmp_path / "new", [runs_dir])
+    assert [(run["configuration"], run["seed"]) for run in finished] == [("DiffusionQL", 1)]
+    assert [job["spec"]["seed"] for job in jobs] == [0]
+
+
+def test_eta_sweep_tunes_on_one_seed_of_every_dataset_and_names_the_best_eta(tmp_path, monkeypatch):
+    args = type("Args", (), {"full": False, "seeds": None, "table": "eta-sweep", "steps": None, "eval_freq": None,
+                             "n_eval_episodes": None, "n_final_episodes": None})()
+    assert tables.resolve_budget(args).seeds == (0,)
+    args.table = "single"
+    assert tables.resolve_budget(args).seeds == tables.SEEDS
+
+    variants = tables.table_variants("eta-sweep", etas=(0.05,))
+    runs = [
+        finished_run(variants[0], 0, 0.2, -100.0), finished_run(variants[1], 0, 0.9, -30.0),
+        finished_run(variants[2], 0, 0.9, -40.0), finished_run(variants[3], 0, 0.9, -35.0),
+    ]
+    cells = tables.summarize(runs, variants, [DATASET])
+    choices = {choice["algo"]: choice for choice in tables.eta_choices(cells, variants, [DATASET])}
+    assert choices["diffusion_ql"]["best_eta"] == 0.05 and choices["diffusion_ql"]["zoo_eta"] == 1.0
+    # A tie on success goes to the better return.
+    assert choices["edp"]["best_eta"] == 0.05
+    lines = tables.eta_choice_lines(list(choices.values()))
+    assert "| DiffusionQL | nav-noisy | 0.05 (1; 2 of 2) | 1 (differs from the sweep's best) |" in lines
 
 
 def test_resume_skips_finished_runs_reuses_identical_ones_and_refuses_other_settings(tmp_path):
