@@ -23,9 +23,10 @@ def coql_data_weights(
     :return: ``(t, weights)``, both of shape (batch,)
     """
     with th.no_grad():
-        t, _, noisy, predicted_noise = model.policy.noised_prediction(features, actions, generator)
+        t, training_noise, noisy, predicted_noise = model.policy.noised_prediction(features, actions, generator)
         noise = th.randn(noisy.shape, device=noisy.device, generator=generator)
-        return t, model.denoising_weights(features, t, noisy, predicted_noise, noise).squeeze(-1)
+        weights = model.denoising_weights(features, t, noisy, predicted_noise, noise, actions, training_noise)
+        return t, weights.squeeze(-1)
 
 
 def actor_weights(model, features: th.Tensor, actions: th.Tensor, generator: th.Generator) -> np.ndarray | None:

@@ -14,6 +14,10 @@ Tables (``--table``):
   choose eta per dataset (Diffusion-QL's table: 0.005 for Kitchen, 1 for locomotion), and where the data has one
   action per state (nav-opt) nothing in it bounds the Q-gradient the actor follows. The report names the best eta
   per dataset beside the zoo config's (``per_dataset``), which the single table trains with on its five seeds.
+- ``coql-weights``: CoQL with Eq. 11's weight on the policy's reverse step (the paper) and on the data's action
+  noised to t - 1 (``weighted_action="forward"``), single actions, beside IDQL and DiffusionBC (the single table's
+  runs). The reverse step depends on the data's action only through a_t, which leaves the weighted regression's
+  minimiser at behaviour cloning's.
 
 Protocol, the same for every run (one function, :func:`train_and_evaluate`, trains every run of every table):
 
@@ -44,6 +48,7 @@ nothing and writes the tables and the figure from the run files present (a missi
     python benchmarks/navigation_tables.py --table chunked
     python benchmarks/navigation_tables.py --table chunk-sweep
     python benchmarks/navigation_tables.py --table eta-sweep
+    python benchmarks/navigation_tables.py --table coql-weights
     python benchmarks/navigation_tables.py --table single --full          # the full budget
     python benchmarks/navigation_tables.py --table single --report-only   # tables + figure from the runs present
 
@@ -90,7 +95,7 @@ ETA_SWEEP_SEEDS = (0,)
 # the goal): nav-opt's demonstrations, proven minimal in tests/test_navigation.py.
 OPTIMAL_RETURN = optimal_return()
 NAVIGATION_RESULTS = RESULTS / "navigation"
-TABLES = ("single", "chunked", "chunk-sweep", "eta-sweep")
+TABLES = ("single", "chunked", "chunk-sweep", "eta-sweep", "coql-weights")
 SWEEP_CHUNK_SIZES = (1, 2, 4, 8)
 # The eta sweep's values besides each algorithm's zoo value: a BC-dominated and an intermediate weight.
 SWEEP_ETAS = (0.05, 0.2)
@@ -180,6 +185,8 @@ QUICK = Budget("quick", 10_000, 1000, 10, 50, SEEDS)
 FULL = Budget("full", 30_000, 2000, 20, 50, SEEDS)
 
 COQL = Variant("CoQL", "coql")
+# Eq. 11's weight on the data's action noised to t - 1 instead of the policy's reverse step (beyond the paper).
+COQL_FORWARD_WEIGHTS = Variant("CoQL, forward weights", "coql", {"weighted_action": "forward"})
 COQL_NO_CONSISTENT_CRITIC = Variant("CoQL, no consistent critic", "coql", {"use_consistent_critic": False})
 # The softmax over Q the CoQL paper describes for its IDQL baseline (IDQL's own default draws by expectile weights).
 IDQL = Variant("IDQL", "idql", {"selection": "softmax"})
@@ -240,7 +247,7 @@ def table_variants(
     """
     The rows of one table.
 
-    :param table: "single", "chunked", "chunk-sweep" or "eta-sweep"
+    :param table: "single", "chunked", "chunk-sweep", "eta-sweep" or "coql-weights"
     :param chunk_size: H of the chunked table
     :param n_action_steps: k of the chunked table
     :param chunk_sizes: the H values of the sweep
@@ -269,6 +276,9 @@ def table_variants(
             for variant in Q_GRADIENT
             for eta, note in ((class_default(variant.algo, "eta"), " (default)"), *((eta, "") for eta in etas))
         ]
+    if table == "coql-weights":
+        # The paper's CoQL, IDQL and DiffusionBC are the single table's runs.
+        return [COQL, COQL_FORWARD_WEIGHTS, IDQL, Variant("DiffusionBC", "diffusion_bc")]
     raise ValueError(f"Unknown table {table!r}: choose one of {list(TABLES)}")
 
 
@@ -790,39 +800,39 @@ def metric_table(
 
 
 def comparison_pairs(variants: Sequence[Variant]) -> list[tuple[Variant, Variant]]:
-    """(CoQL, IDQL) of the same chunking, for every chunking in the table."""
+    """The pairs compared per dataset, the first against the second, within one chunking: CoQL against IDQL, and
+    CoQL with forward weights against IDQL and against the paper's CoQL."""
     pairs = []
-    for coql in variants:
-        if coql.key != COQL.key:
-            continue
-        for idql in variants:
-            same_chunking = (idql.chunk_size, idql.n_action_steps) == (coql.chunk_size, coql.n_action_steps)
-            if idql.key == IDQL.key and same_chunking:
-                pairs.append((coql, idql))
+    for first, second_key in ((COQL, IDQL.key), (COQL_FORWARD_WEIGHTS, IDQL.key), (COQL_FORWARD_WEIGHTS, COQL.key)):
+        for one in (variant for variant in variants if variant.key == first.key):
+            for other in variants:
+                same_chunking = (other.chunk_size, other.n_action_steps) == (one.chunk_size, one.n_action_steps)
+                if other.key == second_key and same_chunking:
+                    pairs.append((one, other))
     return pairs
 
 
 def compare(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]) -> list[dict[str, Any]]:
-    """CoQL against IDQL per dataset (and chunking): both intervals and P(CoQL > IDQL), stochastic selection."""
+    """Each pair of ``comparison_pairs`` per dataset: both intervals and P(first > second), stochastic selection."""
     rows = []
-    for coql, idql in comparison_pairs(variants):
+    for first, second in comparison_pairs(variants):
         for dataset in datasets:
-            coql_runs, idql_runs = cell_runs(runs, coql, dataset), cell_runs(runs, idql, dataset)
+            first_runs, second_runs = cell_runs(runs, first, dataset), cell_runs(runs, second, dataset)
             row: dict[str, Any] = {
-                "dataset": dataset, "chunking": f"H = {coql.chunk_size}, k = {coql.n_action_steps}",
-                "coql": coql.label, "idql": idql.label,
+                "dataset": dataset, "chunking": f"H = {first.chunk_size}, k = {first.n_action_steps}",
+                "first": first.label, "second": second.label,
             }
             for metric in METRICS:
-                if not coql_runs or not idql_runs:
+                if not first_runs or not second_runs:
                     row[metric] = None
                     continue
-                x = [run["final"]["stochastic"][metric] for run in coql_runs]
-                y = [run["final"]["stochastic"][metric] for run in idql_runs]
+                x = [run["final"]["stochastic"][metric] for run in first_runs]
+                y = [run["final"]["stochastic"][metric] for run in second_runs]
                 keys = ("mean", "lower", "upper")
                 row[metric] = {
-                    "coql": dict(zip(keys, interval_estimate(x), strict=True)),
-                    "idql": dict(zip(keys, interval_estimate(y), strict=True)),
-                    "p_coql_better": dict(zip(keys, probability_of_improvement(x, y), strict=True)),
+                    "first": dict(zip(keys, interval_estimate(x), strict=True)),
+                    "second": dict(zip(keys, interval_estimate(y), strict=True)),
+                    "p_first_better": dict(zip(keys, probability_of_improvement(x, y), strict=True)),
                     "seeds": [len(x), len(y)],
                 }
             rows.append(row)
@@ -831,8 +841,8 @@ def compare(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequenc
 
 def comparison_lines(rows: list[dict[str, Any]]) -> list[str]:
     lines = [
-        "| dataset | chunking | metric | CoQL | IDQL | P(CoQL > IDQL) |",
-        "|---|---|---|---|---|---|",
+        "| dataset | chunking | A vs B | metric | A | B | P(A > B) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         for metric, (name, fmt) in METRICS.items():
@@ -841,11 +851,12 @@ def comparison_lines(rows: list[dict[str, Any]]) -> list[str]:
                 cells = [MISSING] * 3
             else:
                 cells = [
-                    format_interval(value["coql"], fmt, value["seeds"][0]),
-                    format_interval(value["idql"], fmt, value["seeds"][1]),
-                    format_interval(value["p_coql_better"], ".2f"),
+                    format_interval(value["first"], fmt, value["seeds"][0]),
+                    format_interval(value["second"], fmt, value["seeds"][1]),
+                    format_interval(value["p_first_better"], ".2f"),
                 ]
-            names = f"| {short_name(row['dataset'])} | {row['chunking']} | {name} | "
+            pair = f"{row['first']} vs {row['second']}"
+            names = f"| {short_name(row['dataset'])} | {row['chunking']} | {pair} | {name} | "
             lines.append(names + " | ".join(cells) + " |")
     return lines
 
@@ -942,8 +953,8 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
     if report["comparison"]:
         lines += [
             "",
-            "**CoQL against IDQL per dataset** (final, stochastic selection; P(CoQL > IDQL): rliable's probability "
-            "of improvement, the chance that a CoQL seed scores above an IDQL seed, ties half, 0.5 = no difference, "
+            "**Pairs compared per dataset** (final, stochastic selection; P(A > B): rliable's probability "
+            "of improvement, the chance that a seed of A scores above a seed of B, ties half, 0.5 = no difference, "
             f"with its {CONFIDENCE:.0%} bootstrap interval)",
             "",
             *comparison_lines(report["comparison"]),

@@ -99,6 +99,8 @@ ALGORITHM_CASES = [
     # The paper's "No Consistent Critic" ablation: the advantage weights use Q itself on the noisy actions.
     AlgorithmCase("coql-no-consistent-critic", CoQL, {"use_consistent_critic": False}, AWR_LOSSES),
     AlgorithmCase("coql-chunked", CoQL, CHUNKS, COQL_LOSSES),
+    # Eq. 11's weight on the data's action noised to t - 1 (beyond the paper), in chunks too: the windows' actions.
+    AlgorithmCase("coql-forward-weights", CoQL, {"weighted_action": "forward", **CHUNKS}, COQL_LOSSES),
     AlgorithmCase("idql", IDQL, BEHAVIOUR_CLONING, IDQL_LOSSES),
     AlgorithmCase("idql-chunked", IDQL, {**BEHAVIOUR_CLONING, **CHUNKS}, IDQL_LOSSES),
     AlgorithmCase("iql", IQL, {}, AWR_LOSSES),

@@ -2,11 +2,13 @@
 update's cost independent of T. What every algorithm owes (learning, save/load, callbacks...) is in the shared
 suite (tests/test_algorithms.py), which runs CoQL with and without the consistent critic, and in chunks."""
 
+import numpy as np
 import pytest
 import torch as th
 
 from sb3_coql import CoQL
 from tests.algorithm_cases import CallCounter, make_model
+from tests.good_bad import GOOD_RADIUS, good_action
 
 
 def test_consistent_critic_is_q_at_step_zero(good_bad_env, good_bad_dataset):
@@ -66,3 +68,40 @@ def test_one_update_evaluates_the_denoiser_once_for_any_T(good_bad_env, good_bad
         model.train(gradient_steps=3, batch_size=64)
         calls[n_steps] = actor.calls
     assert calls[5] == calls[100] == 3
+
+
+def test_forward_weights_score_the_data_action_so_the_policy_itself_improves(good_bad_env, good_bad_dataset):
+    """weighted_action="forward" scores the data's action noised to t - 1: at t = 1 the weight is IQL's
+    exp(alpha (Q(s, a_0) - V(s))), and the weighted regression's minimiser moves towards the good actions. The
+    paper's reverse step scores a function of a_t alone, which leaves the minimiser at cloning's: half the data is
+    good, so the raw policy (one sample, no selection among candidates) stays near a coin flip."""
+    from sb3_coql.common.losses import advantage_weights
+
+    raw_success = {}
+    for weighted_action in ("reverse_step", "forward"):
+        model = make_model(CoQL, good_bad_env, good_bad_dataset, weighted_action=weighted_action, temperature=10.0)
+        model.learn(1500)
+        policy = model.policy
+        observations = th.rand(256, 2) * 2 - 1
+        features = policy.observation_features(observations)
+        actions = th.rand(256, 2) * 2 - 1
+        with th.no_grad():
+            _, training_noise, noisy, predicted = policy.noised_prediction(features, actions)
+            ones = th.ones(256, dtype=th.long)
+            weights = model.denoising_weights(features, ones, noisy, predicted, th.zeros_like(noisy), actions,
+                                              training_noise)
+            iql = advantage_weights(policy.q_value(features, actions), model.value_net(features),
+                                    model.temperature, model.max_weight)
+        if weighted_action == "forward":
+            th.testing.assert_close(weights, iql)
+        else:
+            assert not th.allclose(weights, iql)
+        policy.n_action_samples = 1
+        env_observations = np.random.default_rng(1).uniform(-1, 1, (300, 2)).astype(np.float32)
+        chosen, _ = model.predict(env_observations, deterministic=False)
+        raw_success[weighted_action] = float(np.mean(
+            np.linalg.norm(chosen - good_action(env_observations), axis=1) < GOOD_RADIUS
+        ))
+    assert raw_success["reverse_step"] < 0.7 < raw_success["forward"], raw_success
+    with pytest.raises(ValueError, match="Unknown weighted_action 'posterior'"):
+        make_model(CoQL, good_bad_env, good_bad_dataset, weighted_action="posterior")

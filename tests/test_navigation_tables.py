@@ -213,7 +213,8 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert f"| optimum | {tables.OPTIMAL_RETURN:.1f} |" in text
     assert f"| BC | {tables.MISSING} |" in text
     assert "| CoQL | 0.90 [0.80, 1.00] (2) |" in text
-    assert "| nav-noisy | H = 4, k = 2 | success rate | 0.90 [0.80, 1.00] (2) | 0.50 [0.50, 0.50] (2) | 1.00" in text
+    pair = "| nav-noisy | H = 4, k = 2 | CoQL vs IDQL | success rate |"
+    assert pair + " 0.90 [0.80, 1.00] (2) | 0.50 [0.50, 0.50] (2) | 1.00" in text
     report = json.loads(output.with_suffix(".json").read_text())
     assert report["runs_finished"] == f"4 of {2 * len(variants)}" and report["runs_trained_this_invocation"] == 0
     assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
@@ -282,3 +283,21 @@ def test_stability_report_gives_p_of_improvement_against_the_chunked_reference()
     assert rows == ["| better | nav-noisy | 1.00 [1.00, 1.00] | 1.00 [1.00, 1.00] |"]
     # One seed has no interval: no row rather than a P without one.
     assert not any(line.startswith("| one seed") for line in lines)
+
+
+def test_coql_weights_table_compares_forward_weights_with_the_papers_coql_and_idql(tmp_path):
+    variants = tables.table_variants("coql-weights")
+    forward = next(variant for variant in variants if variant.arguments == {"weighted_action": "forward"})
+    pairs = [(first.label, second.label) for first, second in tables.comparison_pairs(variants)]
+    assert pairs == [("CoQL", "IDQL"), ("CoQL, forward weights", "IDQL"), ("CoQL, forward weights", "CoQL")]
+    runs = [
+        finished_run(forward, 0, 1.0, -30.0), finished_run(forward, 1, 0.9, -35.0),
+        finished_run(tables.COQL, 0, 0.2, -130.0), finished_run(tables.COQL, 1, 0.1, -140.0),
+    ]
+    rows = {(row["first"], row["second"]): row for row in tables.compare(runs, variants, [DATASET])}
+    better = rows[("CoQL, forward weights", "CoQL")]["success_rate"]
+    assert better["p_first_better"]["mean"] == pytest.approx(1.0) and better["seeds"] == [2, 2]
+    assert rows[("CoQL", "IDQL")]["success_rate"] is None
+    lines = tables.comparison_lines(list(rows.values()))
+    expected = "| nav-noisy | H = 1, k = 1 | CoQL, forward weights vs CoQL | success rate | 0.95"
+    assert any(line.startswith(expected) for line in lines)

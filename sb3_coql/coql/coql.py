@@ -1,7 +1,7 @@
 """Consistent Q-Learning (CoQL): an IQL critic, a consistent critic distilled from it, and a diffusion
 policy trained with an advantage-weighted denoising loss that never back-propagates through the chain."""
 
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
@@ -16,6 +16,9 @@ from sb3_coql.common.type_aliases import TrainingBatch
 from sb3_coql.common.utils import gradient_step
 from sb3_coql.coql.policies import CoQLPolicy, MlpPolicy
 from sb3_coql.datasets.offline_data import DatasetSource
+
+WeightedAction = Literal["reverse_step", "forward"]
+WEIGHTED_ACTIONS = ("reverse_step", "forward")
 
 
 def consistency_loss(consistent_q: th.Tensor, target_consistent_q: th.Tensor) -> th.Tensor:
@@ -76,6 +79,13 @@ class CoQL(OfflineAlgorithm):
         invariant to any positive affine transform of Q (see :class:`~sb3_coql.common.policies.DiffusionPolicy`)
     :param use_consistent_critic: train the consistent critic and weight with Q~; ``False`` is the paper's
         "No Consistent Critic" ablation, which weights with Q(s, a_{t-1}) instead
+    :param weighted_action: the a_{t-1} that Eq. 11's weight scores. "reverse_step" (the paper): one reverse step
+        of the current policy from a_t. It depends on the data's action only through a_t, so the weight is
+        independent of eps given (s, a_t) and the weighted regression's minimiser stays E[eps | s, a_t], behaviour
+        cloning's: the weights move the network's capacity, not its optimum. "forward" (beyond the paper): the
+        data's action noised to t - 1 with a_t's noise, the pair the consistent critic trains on (Eq. 10), so the
+        weight depends on the data's action (at t = 1 it is IQL's exp(alpha (Q(s, a_0) - V(s)))) and the
+        minimiser is the advantage-weighted policy's
     :param consistency_tau: EMA rate of the consistency target network of Eq. 10
     :param max_grad_norm: clip the policy's gradient norm to this value (None: no clipping)
     :param actor_lr_decay: multiply the actor's learning rate by a cosine decay from 1 to 0 (IQL's, IDQL's and
@@ -131,6 +141,7 @@ class CoQL(OfflineAlgorithm):
         selection_temperature: float = 1.0,
         standardize_selection: bool = False,
         use_consistent_critic: bool = True,
+        weighted_action: WeightedAction = "reverse_step",
         consistency_tau: float = 0.005,
         max_grad_norm: float | None = None,
         actor_lr_decay: bool = False,
@@ -184,7 +195,10 @@ class CoQL(OfflineAlgorithm):
         self.n_action_samples = n_action_samples
         self.selection_temperature = selection_temperature
         self.standardize_selection = standardize_selection
+        if weighted_action not in WEIGHTED_ACTIONS:
+            raise ValueError(f"Unknown weighted_action {weighted_action!r}: choose one of {list(WEIGHTED_ACTIONS)}")
         self.use_consistent_critic = use_consistent_critic
+        self.weighted_action = weighted_action
         self.consistency_tau = consistency_tau
         self.max_grad_norm = max_grad_norm
         self._set_actor_lr_decay(actor_lr_decay, actor_lr_decay_steps)
@@ -246,14 +260,29 @@ class CoQL(OfflineAlgorithm):
         return loss.item()
 
     def denoising_weights(
-        self, features: th.Tensor, t: th.Tensor, noisy: th.Tensor, predicted_noise: th.Tensor, noise: th.Tensor
+        self,
+        features: th.Tensor,
+        t: th.Tensor,
+        noisy: th.Tensor,
+        predicted_noise: th.Tensor,
+        noise: th.Tensor,
+        actions: th.Tensor | None = None,
+        training_noise: th.Tensor | None = None,
     ) -> th.Tensor:
         """
-        Eq. 11's weights exp(alpha (Q~(s, a_{t-1}, t-1) - V(s))), clipped at ``max_weight``, with a_{t-1} one reverse
-        step of ``noisy`` on the detached ``predicted_noise`` and ``noise``; no gradient reaches any network.
+        Eq. 11's weights exp(alpha (Q~(s, a_{t-1}, t-1) - V(s))), clipped at ``max_weight``; no gradient reaches any
+        network. a_{t-1} (``weighted_action``): one reverse step of ``noisy`` on the detached ``predicted_noise`` and
+        ``noise``, or ``actions`` noised to t - 1 with ``training_noise``, the noise that made ``noisy``.
         """
         with th.no_grad():
-            less_noisy = self.policy.schedule.reverse_step(noisy, t, predicted_noise.detach(), noise)
+            if self.weighted_action == "forward":
+                if actions is None or training_noise is None:
+                    raise ValueError(
+                        'weighted_action="forward" weighs the data actions: pass actions and training_noise'
+                    )
+                less_noisy = self.policy.schedule.q_sample(actions, t - 1, training_noise)
+            else:
+                less_noisy = self.policy.schedule.reverse_step(noisy, t, predicted_noise.detach(), noise)
             return advantage_weights(
                 self.policy.consistent_q_value(features, less_noisy, t - 1),
                 self.value_net(features),
@@ -265,7 +294,9 @@ class CoQL(OfflineAlgorithm):
         """Eq. 11: one denoiser evaluation, one reverse step on its detached output, no gradient through the chain."""
         features = batch.features
         t, noise, noisy, predicted_noise = self.policy.noised_prediction(features, batch.actions, self.train_generator)
-        weights = self.denoising_weights(features, t, noisy, predicted_noise, self._sample_noise(noisy.shape))
+        weights = self.denoising_weights(
+            features, t, noisy, predicted_noise, self._sample_noise(noisy.shape), batch.actions, noise
+        )
         loss = denoising_loss(noise, predicted_noise, weights)  # Eq. 11
         gradient_step(self.actor.optimizer, loss, self.max_grad_norm)
         return {"actor_loss": loss.item(), "mean_advantage_weight": weights.mean().item()}
