@@ -1101,6 +1101,9 @@ def plot_curves(
             style = "-" if variant.key == COQL.key else "-."
         else:
             color, style = plt.cm.tab10(index % 10), "-"
+        counts = [n for n in (len(cell_runs(runs, variant, dataset)) for dataset in datasets) if n]
+        seeds = "" if not counts else f"{min(counts)}" + (f"-{max(counts)}" if max(counts) > min(counts) else "")
+        legend_label = f"{variant.label} ({seeds} seeds)"
         for column, dataset in enumerate(datasets):
             found = cell_runs(runs, variant, dataset)
             for row, metric in enumerate(METRICS):
@@ -1110,7 +1113,7 @@ def plot_curves(
                 mean, lower, upper = curve_interval(values)
                 axis = axes[row][column]
                 axis.plot(steps, mean, style, color=color, marker="o", markersize=2.5, linewidth=1.4,
-                          label=f"{variant.label} ({len(found)} seeds)" if column == 0 and row == 0 else None)
+                          label=legend_label)
                 axis.fill_between(steps, lower, upper, color=color, alpha=0.15, linewidth=0)
     for column, dataset in enumerate(datasets):
         demo = demos.get(dataset)
@@ -1129,7 +1132,7 @@ def plot_curves(
             axis.grid(alpha=0.3)
         axes[1][column].set_xlabel("gradient steps")
     handles, labels = [], []
-    for axis in axes[:, 0]:
+    for axis in axes.flat:
         for handle, label in zip(*axis.get_legend_handles_labels(), strict=True):
             if label not in labels:
                 handles.append(handle)
