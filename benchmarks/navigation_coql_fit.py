@@ -36,9 +36,9 @@ from navigation_tables import (
     NAVIGATION_RESULTS,
     QUICK,
     Variant,
+    missing_runs,
     recorded_arguments,
     run_arguments,
-    run_name,
     run_spec,
     short_name,
 )
@@ -177,15 +177,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     runs_dir = OUTPUT / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
-    for seed in args.seeds:
-        for dataset in args.datasets:
-            for variant in VARIANTS:
-                path = runs_dir / run_name(variant, dataset, seed, QUICK.name)
-                if path.exists() or args.report_only:
-                    continue
-                record = train_and_probe(variant, dataset, seed)
-                atomic_write_text(path, json.dumps(record, indent=2) + "\n")
-                print(f"{variant.label} on {dataset} seed {seed}: {record['raw_policy']}", flush=True)
+    missing = [] if args.report_only else missing_runs(runs_dir, VARIANTS, args.datasets, args.seeds, QUICK.name)
+    for variant, dataset, seed, path in missing:
+        record = train_and_probe(variant, dataset, seed)
+        atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+        print(f"{variant.label} on {dataset} seed {seed}: {record['raw_policy']}", flush=True)
     order = {variant.label: i for i, variant in enumerate(VARIANTS)}
     runs = sorted(
         (json.loads(path.read_text()) for path in runs_dir.glob("*.json")),

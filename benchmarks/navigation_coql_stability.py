@@ -39,8 +39,8 @@ from navigation_tables import (
     QUICK,
     Variant,
     interval_estimate,
+    missing_runs,
     probability_of_improvement,
-    run_name,
     run_spec,
     short_name,
     train_and_evaluate,
@@ -245,20 +245,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     runs_dir = OUTPUT / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     variants = [v for v in VARIANTS if args.only is None or v.label in args.only]
-    for seed in args.seeds:
-        for dataset in args.datasets:
-            for variant in variants:
-                path = runs_dir / run_name(variant, dataset, seed, QUICK.name)
-                if path.exists() or args.report_only:
-                    continue
-                probe = WeightProbe()
-                job = {
-                    "spec": run_spec(variant, dataset, seed, QUICK), "label": variant.label, "key": variant.key,
-                    "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,
-                }
-                record = train_and_evaluate(job)
-                record["probes"] = probe.records
-                atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+    missing = [] if args.report_only else missing_runs(runs_dir, variants, args.datasets, args.seeds, QUICK.name)
+    for variant, dataset, seed, path in missing:
+        probe = WeightProbe()
+        job = {
+            "spec": run_spec(variant, dataset, seed, QUICK), "label": variant.label, "key": variant.key,
+            "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,
+        }
+        record = train_and_evaluate(job)
+        record["probes"] = probe.records
+        atomic_write_text(path, json.dumps(record, indent=2) + "\n")
     runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     order = {v.label: i for i, v in enumerate(VARIANTS)}
     runs.sort(key=lambda run: (order.get(run["configuration"], 99), DATASETS.index(run["dataset"]), run["seed"]))

@@ -295,6 +295,20 @@ def run_name(variant: Variant, dataset: str, seed: int, budget: str) -> str:
     )
 
 
+def missing_runs(
+    runs_dir: Path, variants: Sequence[Variant], datasets: Sequence[str], seeds: Sequence[int], budget: str
+) -> list[tuple[Variant, str, int, Path]]:
+    """(variant, dataset, seed, path) of every run a diagnosis script has not written into ``runs_dir`` yet, seed by
+    seed, for the scripts that resume from their run files without the tables' planning."""
+    return [
+        (variant, dataset, seed, runs_dir / run_name(variant, dataset, seed, budget))
+        for seed in seeds
+        for dataset in datasets
+        for variant in variants
+        if not (runs_dir / run_name(variant, dataset, seed, budget)).exists()
+    ]
+
+
 def run_spec(variant: Variant, dataset: str, seed: int, budget: Budget) -> dict[str, Any]:
     """Everything that makes two runs the same run (a finished run is reused only if its spec is this one)."""
     # The episode filter only where there is one, so the specs of the unfiltered runs are unchanged.
