@@ -590,7 +590,10 @@ def reusable_run(name: str, spec: dict[str, Any], folders: Sequence[Path]) -> Pa
     dataset, chunking, seed and budget."""
     suffix = name[name.index(f"__{spec['dataset'].replace('/', '_')}__"):]
     for folder in folders:
-        same_cell = (path for path in sorted(folder.glob(f"{spec['algo']}__*")) if path.name.endswith(suffix))
+        same_cell = (
+            path for path in sorted(folder.glob(f"{spec['algo']}__*"))
+            if path.name.endswith(suffix) and path.name != name
+        )
         candidates = [folder / name, *same_cell]
         for candidate in candidates:
             if candidate.is_file() and same_training(json.loads(candidate.read_text()), spec):
