@@ -75,6 +75,13 @@ FrankaKitchen-v1:
 # `python -m sb3_coql.zoo train --dataset ...` apply these over the env's entry). sb3coql/* are the D4RL-style
 # datasets sb3-coql builds locally (python -m sb3_coql.datasets); their medium-expert takes the entry as it is.
 per_dataset:
+  sb3_coql/Navigation-v0:
+    # eta from the eta sweep (benchmarks/navigation_tables.py --table eta-sweep, seed 0, 10k steps, final success
+    # with the stochastic selection, return breaking ties; benchmarks/results/navigation/eta-sweep.md). On nav-opt,
+    # one action per state, eta 1 crashes (0.00 / -106.0: the Q term drives the actor off the data, where Q is
+    # extrapolation) and eta 0.05 reaches 0.98 / -27.7 (0.2: 0.98 / -29.7). nav-noisy, nav-slow and nav-slow-noisy
+    # keep the class default 1, the best of 1, 0.2 and 0.05 there (1.00 / -30.0, 1.00 / -54.1, 0.48 / -106.8).
+    navigation/opt-v1: {eta: 0.05}
   Hopper-v5:
     # hopper-medium-v2 gn 9, hopper-medium-replay-v2 gn 4 (main.py:19, 22).
     mujoco/hopper/medium-v0: &hopper_medium {max_grad_norm: 9.0}
