@@ -300,13 +300,11 @@ def missing_runs(
 ) -> list[tuple[Variant, str, int, Path]]:
     """(variant, dataset, seed, path) of every run a diagnosis script has not written into ``runs_dir`` yet, seed by
     seed, for the scripts that resume from their run files without the tables' planning."""
-    return [
+    planned = (
         (variant, dataset, seed, runs_dir / run_name(variant, dataset, seed, budget))
-        for seed in seeds
-        for dataset in datasets
-        for variant in variants
-        if not (runs_dir / run_name(variant, dataset, seed, budget)).exists()
-    ]
+        for seed in seeds for dataset in datasets for variant in variants
+    )
+    return [run for run in planned if not run[3].exists()]
 
 
 def run_spec(variant: Variant, dataset: str, seed: int, budget: Budget) -> dict[str, Any]:
