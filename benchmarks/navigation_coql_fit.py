@@ -9,7 +9,8 @@ weight on one dataset (the navigation tables' zoo settings and budget, no curve)
 - the unweighted denoising error ||eps - eps_theta(a_t, t, s)||^2 per noise level t on one fixed batch of the
   dataset's transitions (the same t and eps for every model): how well each denoiser fits the data;
 - the raw policy, one sample per decision (``n_action_samples=1``, nothing to select): success, return, length,
-  and its actions' mean L2 norm (the speed) on the batch's states against the data's;
+  the episodes that end on an obstacle and at which step, and its actions' mean L2 norm (the speed) on the batch's
+  states against the data's;
 - the policy with the tables' protocol (stochastic selection among N candidates), for reference.
 
     python benchmarks/navigation_coql_fit.py                       # nav-slow, seed 0 (about 15 min here)
@@ -69,10 +70,14 @@ def evaluate(model, seed: int, n_action_samples: int | None = None) -> dict[str,
     finally:
         if saved is not None:
             policy.n_action_samples = saved
+    # An episode that fails before the time limit ended on an obstacle (the env terminates on contact).
+    collided = ~result.successes & (result.lengths < env.spec.max_episode_steps)
     return {
         "success_rate": result.success_rate,
         "mean_return": result.mean_return,
         "mean_length": float(np.mean(result.lengths)),
+        "collision_rate": float(collided.mean()),
+        "mean_collision_step": float(result.lengths[collided].mean()) if collided.any() else None,
     }
 
 
@@ -141,6 +146,14 @@ def train_and_probe(variant: Variant, dataset: str, seed: int) -> dict[str, Any]
     }
 
 
+def collisions(evaluation: dict[str, Any]) -> str:
+    """``rate (mean step)``; "-" for the runs recorded before collisions were (2026-12-22)."""
+    if "collision_rate" not in evaluation:
+        return "-"
+    step = evaluation["mean_collision_step"]
+    return f"{evaluation['collision_rate']:.2f}" + ("" if step is None else f" ({step:.0f})")
+
+
 def markdown(runs: Sequence[dict[str, Any]]) -> list[str]:
     steps = sorted({int(step) for run in runs for step in run["denoising_error"]})
     lines = [
@@ -149,13 +162,15 @@ def markdown(runs: Sequence[dict[str, Any]]) -> list[str]:
         f"Each model trains {QUICK.steps} gradient steps with the navigation tables' zoo settings (no curve). "
         f"Denoising error: unweighted ||eps - eps_theta(a_t, t, s)||^2 on {PROBE_BATCH} of the dataset's transitions, "
         f"the same t and eps for every model. Raw policy: one sample per decision (n_action_samples = 1), "
-        f"{N_EPISODES} episodes; speed: the mean L2 norm of its actions on the same states (the data's beside it). "
+        f"{N_EPISODES} episodes; collisions: the share of episodes that end on an obstacle (the mean step they end at); "
+        "speed: the mean L2 norm of its actions on the same states (the data's beside it). "
         f"Protocol: the tables' stochastic selection among N candidates, {N_EPISODES} episodes. "
         "Written by `benchmarks/navigation_coql_fit.py`.",
         "",
         "| model | dataset | seed | " + " | ".join(f"error t = {step}" for step in steps)
-        + " | raw success | raw return | raw speed (data) | protocol success | protocol return |",
-        "|---" * (8 + len(steps)) + "|",
+        + " | raw success | raw return | raw collisions (at step) | raw speed (data) | protocol success | "
+        "protocol return | protocol collisions (at step) |",
+        "|---" * (10 + len(steps)) + "|",
     ]
     for run in runs:
         errors = " | ".join(f"{run['denoising_error'].get(str(step), run['denoising_error'].get(step)):.3f}"
@@ -163,8 +178,9 @@ def markdown(runs: Sequence[dict[str, Any]]) -> list[str]:
         raw, protocol = run["raw_policy"], run["protocol"]
         lines.append(
             f"| {run['configuration']} | {short_name(run['dataset'])} | {run['seed']} | {errors} | "
-            f"{raw['success_rate']:.2f} | {raw['mean_return']:.1f} | {raw['mean_speed']:.2f} "
-            f"({run['data_mean_speed']:.2f}) | {protocol['success_rate']:.2f} | {protocol['mean_return']:.1f} |"
+            f"{raw['success_rate']:.2f} | {raw['mean_return']:.1f} | {collisions(raw)} | {raw['mean_speed']:.2f} "
+            f"({run['data_mean_speed']:.2f}) | {protocol['success_rate']:.2f} | {protocol['mean_return']:.1f} | "
+            f"{collisions(protocol)} |"
         )
     return lines
 
