@@ -162,8 +162,8 @@ def markdown(runs: Sequence[dict[str, Any]]) -> list[str]:
         f"Each model trains {QUICK.steps} gradient steps with the navigation tables' zoo settings (no curve). "
         f"Denoising error: unweighted ||eps - eps_theta(a_t, t, s)||^2 on {PROBE_BATCH} of the dataset's transitions, "
         f"the same t and eps for every model. Raw policy: one sample per decision (n_action_samples = 1), "
-        f"{N_EPISODES} episodes; collisions: the share of episodes that end on an obstacle (the mean step they end at); "
-        "speed: the mean L2 norm of its actions on the same states (the data's beside it). "
+        f"{N_EPISODES} episodes; collisions: the share of episodes that end on an obstacle (the mean step they end "
+        "at); speed: the mean L2 norm of its actions on the same states (the data's beside it). "
         f"Protocol: the tables' stochastic selection among N candidates, {N_EPISODES} episodes. "
         "Written by `benchmarks/navigation_coql_fit.py`.",
         "",

@@ -983,8 +983,8 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             f"(per seed, the curve's mean at steps {windows[0]['last_steps']} minus its mean at "
             f"{windows[0]['before_steps']}), mean over seeds [{CONFIDENCE:.0%} interval]: \"rising\" or "
             f"\"falling\" where the interval excludes 0 and the change is at least "
-            f"{MATERIAL_CHANGE['success_rate']:.2f}, else \"flat\". The budget is converged for a row whose cells "
-            "are flat.",
+            f"{MATERIAL_CHANGE['success_rate']:.2f}, else \"flat\"; a cell of one seed has no interval and no verdict. "
+            "The budget is converged for a row whose cells are flat.",
             "",
             *late_change_table(cells, variants, datasets, "success_rate"),
         ]
@@ -1058,8 +1058,8 @@ def late_change(runs: Sequence[dict], metric: str) -> dict[str, Any] | None:
     """
     How much a cell was still moving at the end of its budget: per seed, the mean of the curve over the last
     ``LATE_WINDOW`` of the budget minus its mean over the window before, as the mean over seeds with its interval
-    and a verdict ("rising" or "falling" where the interval excludes 0 and the change is material, else "flat").
-    None without two windows.
+    and a verdict ("rising" or "falling" where the interval excludes 0 and the change is material, else "flat"; none
+    from one seed). None without two windows.
     """
     steps, values = run_curves(runs, metric)
     if len(steps) == 0:
@@ -1070,7 +1070,8 @@ def late_change(runs: Sequence[dict], metric: str) -> dict[str, Any] | None:
     if not last.any() or not before.any():
         return None
     mean, lower, upper = interval_estimate(values[:, last].mean(axis=1) - values[:, before].mean(axis=1))
-    verdict = "flat"
+    # One seed has no interval, so no verdict: a single curve's wiggle is not a trend.
+    verdict = "flat" if lower is not None else "one seed, no verdict"
     if lower is not None and lower > 0 and mean >= MATERIAL_CHANGE[metric]:
         verdict = "rising"
     elif upper is not None and upper < 0 and mean <= -MATERIAL_CHANGE[metric]:

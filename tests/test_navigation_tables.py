@@ -191,6 +191,8 @@ def test_a_curve_is_flat_unless_its_last_fifth_moved_materially_on_every_resampl
     assert tables.late_change(runs_with([(0.5, 0.8), (0.8, 0.5)]), "success_rate")["verdict"] == "flat"
     assert tables.late_change(runs_with([(0.9, 0.5), (0.8, 0.4)]), "success_rate")["verdict"] == "falling"
     assert tables.late_change([], "success_rate") is None
+    # A single seed's drop of 0.4 has no interval: no verdict rather than "flat".
+    assert tables.late_change(runs_with([(0.9, 0.5)]), "success_rate")["verdict"] == "one seed, no verdict"
 
 
 def test_report_only_tables_from_the_runs_present(tmp_path):
