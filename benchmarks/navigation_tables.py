@@ -1119,7 +1119,7 @@ def plot_curves(
             color, style = plt.cm.tab10(index % 10), "-"
         counts = [n for n in (len(cell_runs(runs, variant, dataset)) for dataset in datasets) if n]
         seeds = "" if not counts else f"{min(counts)}" + (f"-{max(counts)}" if max(counts) > min(counts) else "")
-        legend_label = f"{variant.label} ({seeds} seeds)"
+        legend_label = f"{variant.label} ({seeds} seed{'' if seeds == '1' else 's'})"
         for column, dataset in enumerate(datasets):
             found = cell_runs(runs, variant, dataset)
             for row, metric in enumerate(METRICS):
