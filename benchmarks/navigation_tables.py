@@ -66,7 +66,7 @@ import tempfile
 import textwrap
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -472,8 +472,16 @@ def demonstration_summary(data) -> dict[str, Any]:
         "success_rate": float(np.mean(successes)) if successes is not None else None,
         "mean_return": float(returns.mean()),
         "std_return": float(returns.std()),
+        SUCCESS_RETURN: success_return(returns, successes),
         "n_episodes": len(returns),
     }
+
+
+def success_return(returns: Sequence[float], successes: Sequence[bool] | None) -> float | None:
+    """Mean return of the episodes that reached the goal (None without any): how fast, apart from how often."""
+    if successes is None or not np.any(successes):
+        return None
+    return float(np.mean(np.asarray(returns, dtype=float)[np.asarray(successes, dtype=bool)]))
 
 
 # ----------------------------------------------------------------------------------------------- planning
@@ -720,6 +728,8 @@ PROTOCOLS = {
     ),
 }
 METRICS = {"success_rate": ("success rate", ".2f"), "mean_return": ("return", ".1f")}
+# The final stochastic evaluation's return over its successful episodes only.
+SUCCESS_RETURN = "success_mean_return"
 
 
 def cell_runs(runs: Sequence[dict], variant: Variant, dataset: str) -> list[dict]:
@@ -734,6 +744,15 @@ def cell_runs(runs: Sequence[dict], variant: Variant, dataset: str) -> list[dict
     )
 
 
+def interval_cell(values: Iterable[float | None]) -> dict[str, Any] | None:
+    """Mean over the seeds that have a value, with its interval; None when none has."""
+    present = [value for value in values if value is not None]
+    if not present:
+        return None
+    mean, lower, upper = interval_estimate(present)
+    return {"mean": mean, "lower": lower, "upper": upper, "n": len(present)}
+
+
 def summarize(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]) -> dict[str, Any]:
     """Per (variant, dataset): for every protocol and metric the mean over seeds and its interval."""
     cells: dict[str, dict[str, Any]] = {}
@@ -745,11 +764,11 @@ def summarize(runs: Sequence[dict], variants: Sequence[Variant], datasets: Seque
             for protocol, (_, read) in PROTOCOLS.items():
                 for metric in METRICS:
                     # A run whose budget held no evaluation before its end has no best during training.
-                    values = [value for value in (read(run, metric) for run in found) if value is not None]
-                    cell[f"{protocol}_{metric}"] = None
-                    if values:
-                        mean, lower, upper = interval_estimate(values)
-                        cell[f"{protocol}_{metric}"] = {"mean": mean, "lower": lower, "upper": upper, "n": len(values)}
+                    cell[f"{protocol}_{metric}"] = interval_cell(read(run, metric) for run in found)
+            finals = (run["final"]["stochastic"] for run in found)
+            cell[f"stochastic_{SUCCESS_RETURN}"] = interval_cell(
+                success_return(final["returns"], final["successes"]) for final in finals
+            )
             for metric in METRICS:
                 cell[f"late_change_{metric}"] = late_change(found, metric)
             cells[variant.label][dataset] = cell
@@ -771,7 +790,8 @@ def demonstrations(runs: Sequence[dict], datasets: Sequence[str]) -> dict[str, d
     rows: dict[str, dict | None] = {}
     for dataset in datasets:
         recorded = [run["demonstrations"] for run in runs if run["dataset"] == dataset and "demonstrations" in run]
-        if recorded:
+        # Runs recorded before 2026-12-22 lack the successful episodes' return: the dataset gives it then.
+        if recorded and SUCCESS_RETURN in recorded[0]:
             rows[dataset] = recorded[0]
             continue
         try:
@@ -784,7 +804,7 @@ def demonstrations(runs: Sequence[dict], datasets: Sequence[str]) -> dict[str, d
             rows[dataset] = demonstration_summary(load_offline_data(dataset, env.observation_space, env.action_space))
         except Exception as error:  # a report of the runs present must not fail on a dataset not stored here
             print(f"no demonstrations row for {dataset}: {error}", flush=True)
-            rows[dataset] = None
+            rows[dataset] = recorded[0] if recorded else None
     return rows
 
 
@@ -792,7 +812,7 @@ def metric_table(
     cells: dict, demos: dict, variants: Sequence[Variant], datasets: Sequence[str], protocol: str, metric: str
 ) -> list[str]:
     """A row per configuration (demonstrations first; the optimum under the returns), a column per dataset."""
-    fmt = METRICS[metric][1]
+    fmt = METRICS.get(metric, ("", ".1f"))[1]
     lines = ["| | " + " | ".join(short_name(dataset) for dataset in datasets) + " |"]
     lines.append("|---" * (len(datasets) + 1) + "|")
     demo_cells = []
@@ -805,7 +825,7 @@ def metric_table(
         else:
             demo_cells.append(format(row[metric], fmt))
     lines.append("| demonstrations | " + " | ".join(demo_cells) + " |")
-    if metric == "mean_return":
+    if metric in ("mean_return", SUCCESS_RETURN):
         lines.append("| optimum | " + " | ".join(f"{OPTIMAL_RETURN:.1f}" for _ in datasets) + " |")
     for variant in variants:
         values = [cells[variant.label][dataset][f"{protocol}_{metric}"] for dataset in datasets]
@@ -965,6 +985,14 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             heading = f"{name.capitalize()}, {title}" if protocol == "best" else f"{name.capitalize()}, final, {title}"
             lines += ["", f"**{heading}**", ""]
             lines += metric_table(cells, demos, variants, datasets, protocol, metric)
+    lines += [
+        "",
+        "**Return of the successful episodes, final, stochastic selection** (per seed, the mean return of the "
+        "episodes that reached the goal; the mean over the seeds that had one): how fast a method gets there, apart "
+        "from how often",
+        "",
+        *metric_table(cells, demos, variants, datasets, "stochastic", SUCCESS_RETURN),
+    ]
     if report["comparison"]:
         lines += [
             "",

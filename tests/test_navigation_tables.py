@@ -18,6 +18,8 @@ BUDGET = tables.Budget("custom", steps=20, eval_freq=10, n_eval_episodes=2, n_fi
 def finished_run(variant, seed: int, success: float, mean_return: float, budget=BUDGET) -> dict:
     """A run's JSON as train_and_evaluate writes it, with made-up scores."""
     spec = tables.run_spec(variant, DATASET, seed, budget)
+    n_successes = round(10 * success)
+    episodes = {"returns": [mean_return] * 10, "successes": [True] * n_successes + [False] * (10 - n_successes)}
     evaluation = {"success_rate": success, "mean_return": mean_return}
     return {
         "name": tables.run_name(variant, DATASET, seed, budget.name),
@@ -31,9 +33,15 @@ def finished_run(variant, seed: int, success: float, mean_return: float, budget=
         "train_seconds": 2.0,
         "eval_seconds": 1.0,
         "curve": {"gradient_steps": [10, 20], "success_rate": [0.0, success], "mean_return": [-100.0, mean_return]},
-        "final": {"stochastic": dict(evaluation), "argmax": {"success_rate": 0.0, "mean_return": -150.0}},
+        "final": {
+            "stochastic": {**evaluation, **episodes},
+            "argmax": {"success_rate": 0.0, "mean_return": -150.0, "returns": [-150.0] * 10, "successes": [False] * 10},
+        },
         "best_during_training": {"gradient_steps": 20, **evaluation},
-        "demonstrations": {"success_rate": 0.7, "mean_return": -50.0, "std_return": 20.0, "n_episodes": 200},
+        "demonstrations": {
+            "success_rate": 0.7, "mean_return": -50.0, "std_return": 20.0, "success_mean_return": -40.0,
+            "n_episodes": 200,
+        },
     }
 
 
@@ -195,6 +203,12 @@ def test_a_curve_is_flat_unless_its_last_fifth_moved_materially_on_every_resampl
     assert tables.late_change(runs_with([(0.9, 0.5)]), "success_rate")["verdict"] == "one seed, no verdict"
 
 
+def test_the_successful_episodes_return_leaves_the_failures_out():
+    assert tables.success_return([-26.0, -26.0, -100.0], [True, True, False]) == -26.0
+    assert tables.success_return([-100.0, -120.0], [False, False]) is None
+    assert tables.success_return([-26.0], None) is None
+
+
 def test_report_only_tables_from_the_runs_present(tmp_path):
     runs_dir, output, figure = tmp_path / "runs", tmp_path / "chunked", tmp_path / "figure.png"
     variants = {variant.label: variant for variant in tables.table_variants("chunked")}
@@ -217,6 +231,8 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert "| CoQL | 0.90 [0.80, 1.00] (2) |" in text
     pair = "| nav-noisy | H = 4, k = 2 | CoQL vs IDQL | success rate |"
     assert pair + " 0.90 [0.80, 1.00] (2) | 0.50 [0.50, 0.50] (2) | 1.00" in text
+    fastest = text[text.index("**Return of the successful episodes"):]
+    assert "| demonstrations | -40.0 |" in fastest and "| CoQL | -33.0 [-40.0, -26.0] (2) |" in fastest
     report = json.loads(output.with_suffix(".json").read_text())
     assert report["runs_finished"] == f"4 of {2 * len(variants)}" and report["runs_trained_this_invocation"] == 0
     assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
