@@ -77,6 +77,17 @@ FrankaKitchen-v1:
 
 # Gradient-norm clips of the other datasets (Diffusion-QL's table, main.py:17-38, which EDP's hps.py copies).
 per_dataset:
+  sb3_coql/Navigation-v0:
+    # eta from the eta sweep (benchmarks/navigation_tables.py --table eta-sweep, seed 0, 10k steps, final success
+    # with the stochastic selection, return breaking ties; benchmarks/results/navigation/eta-sweep.md). The class
+    # default 2 (EDP's locomotion value) is the worst of 2, 0.2 and 0.05 on every dataset but nav-slow: nav-opt
+    # 0.22 / -98.9 at 2 against 0.94 / -31.2 at 0.05 (0.2: 0.92 / -33.0); nav-noisy 0.92 / -43.7 against
+    # 1.00 / -30.0 at 0.2 (0.05: 1.00 / -30.9); nav-slow 0.88 / -53.2 against 0.92 / -59.1 at 0.2 (0.05: 0.86);
+    # nav-slow-noisy 0.20 / -120.2 against 0.44 / -112.7 at 0.2 (0.05: 0.36).
+    navigation/opt-v1: {eta: 0.05}
+    navigation/noisy-v1: {eta: 0.2}
+    navigation/slow-v1: {eta: 0.2}
+    navigation/slow-noisy-v1: {eta: 0.2}
   Hopper-v5:
     mujoco/hopper/medium-v0: &hopper_medium {max_grad_norm: 9.0}
     sb3coql/hopper/medium-v0: *hopper_medium
