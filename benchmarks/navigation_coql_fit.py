@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from navigation_slow_noisy import OUTCOMES, outcome
 from navigation_tables import (
     COQL,
     COQL_FORWARD_WEIGHTS,
@@ -63,21 +64,29 @@ def evaluate(model, seed: int, n_action_samples: int | None = None) -> dict[str,
     saved = getattr(policy, "n_action_samples", None)
     if n_action_samples is not None and saved is not None:
         policy.n_action_samples = n_action_samples
+    ends: list[str] = []
+
+    def record_end(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
+        if local_vars["done"]:
+            info = local_vars["info"]
+            ends.append(outcome(info["terminal_observation"], info))
+
     try:
         env = Monitor(gym.make(ENV_ID))
         env.reset(seed=seed + 1000)
-        result = evaluate_with_success(model, env, N_EPISODES, deterministic=False)
+        result = evaluate_with_success(model, env, N_EPISODES, deterministic=False, callback=record_end)
     finally:
         if saved is not None:
             policy.n_action_samples = saved
-    # An episode that fails before the time limit ended on an obstacle (the env terminates on contact).
-    collided = ~result.successes & (result.lengths < env.spec.max_episode_steps)
+    collided = np.array([end not in ("success", "timeout") for end in ends])
     return {
         "success_rate": result.success_rate,
         "mean_return": result.mean_return,
         "mean_length": float(np.mean(result.lengths)),
         "collision_rate": float(collided.mean()),
         "mean_collision_step": float(result.lengths[collided].mean()) if collided.any() else None,
+        # Where the episodes ended, as navigation_slow_noisy.py classifies them (its OUTCOMES).
+        **{f"{name}_rate": ends.count(name) / len(ends) for name in OUTCOMES},
     }
 
 
@@ -147,11 +156,14 @@ def train_and_probe(variant: Variant, dataset: str, seed: int) -> dict[str, Any]
 
 
 def collisions(evaluation: dict[str, Any]) -> str:
-    """``rate (mean step)``; "-" for the runs recorded before collisions were (2026-12-22)."""
+    """``rate (mean step)``, then the share on the wall between the slits; "-" where the run did not record it."""
     if "collision_rate" not in evaluation:
         return "-"
     step = evaluation["mean_collision_step"]
-    return f"{evaluation['collision_rate']:.2f}" + ("" if step is None else f" ({step:.0f})")
+    text = f"{evaluation['collision_rate']:.2f}" + ("" if step is None else f" ({step:.0f})")
+    if "middle_wall_rate" in evaluation:
+        text += f", middle wall {evaluation['middle_wall_rate']:.2f}"
+    return text
 
 
 def markdown(runs: Sequence[dict[str, Any]]) -> list[str]:
@@ -163,7 +175,8 @@ def markdown(runs: Sequence[dict[str, Any]]) -> list[str]:
         f"Denoising error: unweighted ||eps - eps_theta(a_t, t, s)||^2 on {PROBE_BATCH} of the dataset's transitions, "
         f"the same t and eps for every model. Raw policy: one sample per decision (n_action_samples = 1), "
         f"{N_EPISODES} episodes; collisions: the share of episodes that end on an obstacle (the mean step they end "
-        "at); speed: the mean L2 norm of its actions on the same states (the data's beside it). "
+        "at), and the share that end on the solid wall between the slits (middle wall); speed: the mean L2 norm "
+        "of its actions on the same states (the data's beside it). "
         f"Protocol: the tables' stochastic selection among N candidates, {N_EPISODES} episodes. "
         "Written by `benchmarks/navigation_coql_fit.py`.",
         "",

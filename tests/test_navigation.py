@@ -263,3 +263,31 @@ def test_all_datasets_registered_with_builders(minari_dir):
     assert dataset.total_episodes == DEFAULT_N_EPISODES
     with pytest.raises(ValueError, match="Unknown navigation dataset"):
         build_navigation_dataset("navigation/unknown-v0")
+
+
+class StraightAhead:
+    """Full speed towards +x from the start, at y = 0: straight into the wall between the slits."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        return np.tile(np.array([1.0, 0.0], dtype=np.float32), (len(observation), 1)), state
+
+
+def test_evaluation_callback_sees_where_each_episode_ends():
+    from stable_baselines3.common.monitor import Monitor
+
+    from sb3_coql.common.evaluation import evaluate_with_success
+
+    ends, steps = [], []
+
+    def record(local_vars, _globals):
+        steps.append(local_vars["current_lengths"][0])
+        if local_vars["done"]:
+            ends.append(local_vars["info"]["terminal_observation"])
+
+    env = Monitor(gym.make(NAVIGATION_ENV_ID))
+    result = evaluate_with_success(StraightAhead(), env, n_eval_episodes=2, callback=record)
+    assert not result.successes.any() and len(ends) == 2
+    # Each episode stops on the wall's near face, at y = 0, after the steps it took to get there.
+    for end in ends:
+        assert end[0] == pytest.approx(-WALL_HALF_THICKNESS, abs=1e-5) and end[1] == 0.0
+    assert len(steps) == int(result.lengths.sum())

@@ -2,6 +2,7 @@
 and the D4RL-normalised score of each episode."""
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,7 +52,11 @@ class EvaluationResult:
 
 
 def evaluate_with_success(
-    model: BaseAlgorithm, env: gym.Env | VecEnv, n_eval_episodes: int = 10, deterministic: bool = True
+    model: BaseAlgorithm,
+    env: gym.Env | VecEnv,
+    n_eval_episodes: int = 10,
+    deterministic: bool = True,
+    callback: Callable[[dict[str, Any], dict[str, Any]], None] | None = None,
 ) -> EvaluationResult:
     """
     Roll ``model`` out for ``n_eval_episodes`` episodes, reading success the way SB3's ``EvalCallback`` does.
@@ -60,12 +65,16 @@ def evaluate_with_success(
     :param env: the environment (wrap it in ``Monitor`` to count whole episodes, as SB3 recommends)
     :param n_eval_episodes: number of episodes
     :param deterministic: arg-max energy-based selection instead of sampling among the candidates
+    :param callback: called after every step as SB3's ``evaluate_policy`` calls its own, ``callback(locals(),
+        globals())``, e.g. to read where episodes end (``locals()["info"]["terminal_observation"]``)
     """
     successes: list[bool] = []
 
     def record_success(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
         if local_vars["done"] and "is_success" in local_vars["info"]:
             successes.append(bool(local_vars["info"]["is_success"]))
+        if callback is not None:
+            callback(local_vars, _globals)
 
     returns, lengths = evaluate_policy(
         model, env, n_eval_episodes, deterministic=deterministic, return_episode_rewards=True, callback=record_success
