@@ -1229,9 +1229,11 @@ def write_outputs(
     }
     write_report(report, output, markdown(report, runs, variants, figure))
     if runs:
+        # The seeds that finished, not the ones asked for: a partial table must not claim seeds it lacks.
+        finished_seeds = sorted({run["seed"] for run in runs})
         title = (
-            f"Navigation, {table} table: {budget.name} budget, seeds {list(budget.seeds)}, stochastic selection; "
-            f"mean over seeds and {CONFIDENCE:.0%} bootstrap band"
+            f"Navigation, {table} table: {budget.name} budget, seeds {finished_seeds} (each line's count in its "
+            f"legend), stochastic selection; mean over seeds and {CONFIDENCE:.0%} bootstrap band"
         )
         plot_curves(runs, variants, datasets, demos, figure, title)
         print(f"figure: {figure}", flush=True)
