@@ -1257,9 +1257,14 @@ def resolve_budget(args: argparse.Namespace) -> Budget:
         budget = replace(budget, name="custom", **changes)
     if args.seeds is not None:
         budget = replace(budget, seeds=tuple(args.seeds))
-    elif args.table == "eta-sweep":
-        budget = replace(budget, seeds=ETA_SWEEP_SEEDS)
+    else:
+        budget = replace(budget, seeds=table_seeds(args.table))
     return budget
+
+
+def table_seeds(table: str) -> tuple[int, ...]:
+    """The seeds a table reports by default: the tuning seed for the eta sweep, the five seeds for the others."""
+    return ETA_SWEEP_SEEDS if table == "eta-sweep" else SEEDS
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -1321,6 +1326,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         reuse_dirs = []
 
     jobs, finished = plan_runs(variants, datasets, budget, runs_dir, reuse_dirs, args.device, args.report_only)
+    # --seeds picks what to train, as --only does; the report covers the table's seeds as well, so a per-seed
+    # invocation cannot overwrite the committed report with that seed alone.
+    report_budget = replace(budget, seeds=tuple(sorted(set(budget.seeds) | set(table_seeds(args.table)))))
+    if report_budget != budget:
+        _, finished = plan_runs(variants, datasets, report_budget, runs_dir, reuse_dirs, args.device, args.report_only)
     if args.report_only:
         jobs = []
     if args.only:
@@ -1340,7 +1350,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "wall_seconds_this_invocation": round(wall, 1),
         "failures": failures,
     }
-    write_outputs(args.table, finished + trained, variants, datasets, budget, output, figure, extra)
+    write_outputs(args.table, finished + trained, variants, datasets, report_budget, output, figure, extra)
     if failures:
         sys.exit(f"{len(failures)} runs failed (the others are saved; run the same command again to retry them):\n"
                  + "\n".join(failures))

@@ -234,7 +234,9 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     fastest = text[text.index("**Return of the successful episodes"):]
     assert "| demonstrations | -40.0 |" in fastest and "| CoQL | -33.0 [-40.0, -26.0] (2) |" in fastest
     report = json.loads(output.with_suffix(".json").read_text())
-    assert report["runs_finished"] == f"4 of {2 * len(variants)}" and report["runs_trained_this_invocation"] == 0
+    # The report covers the table's five seeds besides the two asked for (three of them with no runs here).
+    n_seeds = len(tables.SEEDS)
+    assert report["runs_finished"] == f"4 of {n_seeds * len(variants)}" and report["runs_trained_this_invocation"] == 0
     assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
     # Two evaluations (10, 20): the last fifth of the budget holds one, the fifth before none, so no verdict.
     assert report["cells"]["CoQL"][DATASET]["late_change_success_rate"] is None
@@ -259,6 +261,27 @@ def test_only_trains_the_rows_named_and_reports_the_whole_table(tmp_path, monkey
                  "--n-eval-episodes", "2", "--n-final-episodes", "3", "--seeds", "0", "1", "--only", "BC"])
     assert [job["label"] for job in trained] == ["BC", "BC"]
     assert "| CoQL | 1.00 [1.00, 1.00] (2) |" in output.with_suffix(".md").read_text()
+
+
+def test_seeds_train_those_seeds_and_the_report_keeps_the_others(tmp_path, monkeypatch):
+    # The README's one-command-per-seed runs must not overwrite the committed table with one seed's runs.
+    runs_dir, output = tmp_path / "runs", tmp_path / "chunked"
+    variants = {variant.label: variant for variant in tables.table_variants("chunked")}
+    for seed in (0, 1):
+        write_run(runs_dir, finished_run(variants["CoQL"], seed, 1.0, -26.0))
+    trained = []
+
+    def run_jobs(jobs, workers):
+        trained.extend(jobs)
+        return [], []
+
+    monkeypatch.setattr(tables, "run_jobs", run_jobs)
+    tables.main(["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
+                 "--figure", str(tmp_path / "figure.png"), "--steps", "20", "--eval-freq", "10",
+                 "--n-eval-episodes", "2", "--n-final-episodes", "3", "--seeds", "2", "--only", "BC"])
+    assert [(job["label"], job["spec"]["seed"]) for job in trained] == [("BC", 2)]
+    assert "| CoQL | 1.00 [1.00, 1.00] (2) |" in output.with_suffix(".md").read_text()
+    assert json.loads(output.with_suffix(".json").read_text())["budget"]["seeds"] == list(tables.SEEDS)
 
 
 def test_filtered_bc_rows_train_on_the_best_episodes_and_leave_other_specs_unchanged():
