@@ -243,8 +243,9 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert figure.stat().st_size > 0
 
 
-def test_only_trains_the_rows_named_and_reports_the_whole_table(tmp_path, monkeypatch):
-    # A rerun of some rows must not overwrite the committed table with those rows alone.
+def train_part_of_the_chunked_table(tmp_path, monkeypatch, selection: list[str]) -> tuple[list[dict], Path]:
+    """Run the chunked table's command with ``selection`` (``--seeds``, ``--only``) over finished CoQL runs of seeds
+    0 and 1, training nothing: the jobs it would have trained, and its report's path without suffix."""
     runs_dir, output = tmp_path / "runs", tmp_path / "chunked"
     variants = {variant.label: variant for variant in tables.table_variants("chunked")}
     for seed in (0, 1):
@@ -258,27 +259,20 @@ def test_only_trains_the_rows_named_and_reports_the_whole_table(tmp_path, monkey
     monkeypatch.setattr(tables, "run_jobs", run_jobs)
     tables.main(["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
                  "--figure", str(tmp_path / "figure.png"), "--steps", "20", "--eval-freq", "10",
-                 "--n-eval-episodes", "2", "--n-final-episodes", "3", "--seeds", "0", "1", "--only", "BC"])
+                 "--n-eval-episodes", "2", "--n-final-episodes", "3", *selection])
+    return trained, output
+
+
+def test_only_trains_the_rows_named_and_reports_the_whole_table(tmp_path, monkeypatch):
+    # A rerun of some rows must not overwrite the committed table with those rows alone.
+    trained, output = train_part_of_the_chunked_table(tmp_path, monkeypatch, ["--seeds", "0", "1", "--only", "BC"])
     assert [job["label"] for job in trained] == ["BC", "BC"]
     assert "| CoQL | 1.00 [1.00, 1.00] (2) |" in output.with_suffix(".md").read_text()
 
 
 def test_seeds_train_those_seeds_and_the_report_keeps_the_others(tmp_path, monkeypatch):
     # The README's one-command-per-seed runs must not overwrite the committed table with one seed's runs.
-    runs_dir, output = tmp_path / "runs", tmp_path / "chunked"
-    variants = {variant.label: variant for variant in tables.table_variants("chunked")}
-    for seed in (0, 1):
-        write_run(runs_dir, finished_run(variants["CoQL"], seed, 1.0, -26.0))
-    trained = []
-
-    def run_jobs(jobs, workers):
-        trained.extend(jobs)
-        return [], []
-
-    monkeypatch.setattr(tables, "run_jobs", run_jobs)
-    tables.main(["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
-                 "--figure", str(tmp_path / "figure.png"), "--steps", "20", "--eval-freq", "10",
-                 "--n-eval-episodes", "2", "--n-final-episodes", "3", "--seeds", "2", "--only", "BC"])
+    trained, output = train_part_of_the_chunked_table(tmp_path, monkeypatch, ["--seeds", "2", "--only", "BC"])
     assert [(job["label"], job["spec"]["seed"]) for job in trained] == [("BC", 2)]
     assert "| CoQL | 1.00 [1.00, 1.00] (2) |" in output.with_suffix(".md").read_text()
     assert json.loads(output.with_suffix(".json").read_text())["budget"]["seeds"] == list(tables.SEEDS)
