@@ -1325,12 +1325,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     if runs_dir.resolve() != default_runs_dir.resolve():
         reuse_dirs = []
 
-    jobs, finished = plan_runs(variants, datasets, budget, runs_dir, reuse_dirs, args.device, args.report_only)
     # --seeds picks what to train, as --only does; the report covers the table's seeds as well, so a per-seed
     # invocation cannot overwrite the committed report with that seed alone.
     report_budget = replace(budget, seeds=tuple(sorted(set(budget.seeds) | set(table_seeds(args.table)))))
-    if report_budget != budget:
-        _, finished = plan_runs(variants, datasets, report_budget, runs_dir, reuse_dirs, args.device, args.report_only)
+    jobs, finished = plan_runs(variants, datasets, report_budget, runs_dir, reuse_dirs, args.device, args.report_only)
+    jobs = [job for job in jobs if job["spec"]["seed"] in budget.seeds]
     if args.report_only:
         jobs = []
     if args.only:
