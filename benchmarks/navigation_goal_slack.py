@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from navigation_slow_noisy import stochastic_actor
 from navigation_tables import ENV_ID, MISSING, QUICK, Variant, run_arguments, run_spec, table_variants
 from results_io import RESULTS, run_metadata, write_report
 from sb3_coql.datasets.navigation import NAVIGATION_OPT
@@ -56,7 +57,8 @@ def models() -> list[tuple[str, Variant]]:
 
 
 def play(act, reset, n_episodes: int, seed: int) -> list[dict[str, Any]]:
-    """``n_episodes`` episodes of ``act(observation)``: each one's positions, actions and whether it succeeded."""
+    """``n_episodes`` episodes of ``act(observation, step)``: each one's positions, actions and whether it
+    succeeded."""
     env = gym.make(ENV_ID)
     env.reset(seed=seed + 1000)  # seeded once, as the tables' evaluations are
     episodes = []
@@ -65,7 +67,7 @@ def play(act, reset, n_episodes: int, seed: int) -> list[dict[str, Any]]:
         reset()
         positions, actions, done, info = [observation], [], False, {}
         while not done:
-            action = np.asarray(act(observation), dtype=np.float64)
+            action = np.asarray(act(observation, len(actions)), dtype=np.float64)
             observation, _, terminated, truncated, info = env.step(action)
             positions.append(observation)
             actions.append(np.clip(action, -1.0, 1.0))
@@ -123,16 +125,7 @@ def train(variant: Variant, seed: int):
 
 def model_episodes(model, n_episodes: int, seed: int) -> list[dict[str, Any]]:
     """A model's episodes with the stochastic selection (the tables' protocol), its chunk state carried."""
-    memory: dict[str, Any] = {"state": None}
-
-    def reset() -> None:
-        memory["state"] = None
-
-    def act(observation: np.ndarray) -> np.ndarray:
-        action, memory["state"] = model.predict(observation, state=memory["state"], deterministic=False)
-        return action
-
-    return play(act, reset, n_episodes, seed)
+    return play(*stochastic_actor(model), n_episodes, seed)
 
 
 def markdown(rows: list[tuple[str, dict[str, Any]]], optimum_steps: int, seed: int) -> list[str]:
@@ -179,7 +172,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = [
         (
             "demonstrator (the data's policy)",
-            summary(play(demonstrator, demonstrator.reset, N_EPISODES, args.seed), optimum_steps),
+            summary(play(lambda obs, _: demonstrator(obs), demonstrator.reset, N_EPISODES, args.seed), optimum_steps),
         )
     ]
     for label, variant in models():

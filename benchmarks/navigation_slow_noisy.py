@@ -169,9 +169,10 @@ def play_nearest_neighbour(dataset: str, n_neighbours: int, n_episodes: int, see
     return run_episodes(act, reset, n_episodes, seed)
 
 
-def play_model(model, n_episodes: int, seed: int) -> dict[str, Any]:
-    """A trained model's episodes with the stochastic selection, its chunk state carried between steps."""
-    memory: dict[str, Any] = {}
+def stochastic_actor(model) -> tuple[Callable[[np.ndarray, int], np.ndarray], Callable[[], None]]:
+    """``(act, reset)`` playing a trained model with the stochastic selection, its chunk state carried between steps
+    and dropped by ``reset`` at each episode's start."""
+    memory: dict[str, Any] = {"state": None}
 
     def reset() -> None:
         memory["state"] = None
@@ -180,7 +181,12 @@ def play_model(model, n_episodes: int, seed: int) -> dict[str, Any]:
         action, memory["state"] = model.predict(observation, state=memory["state"], deterministic=False)
         return action
 
-    return run_episodes(act, reset, n_episodes, seed)
+    return act, reset
+
+
+def play_model(model, n_episodes: int, seed: int) -> dict[str, Any]:
+    """A trained model's episodes with the stochastic selection (:func:`stochastic_actor`)."""
+    return run_episodes(*stochastic_actor(model), n_episodes, seed)
 
 
 def train_bc(chunk_size: int, seed: int, dataset: str = NAVIGATION_SLOW_NOISY, **arguments: Any):

@@ -14,7 +14,8 @@ def goal_slack():
 
 def test_the_demonstrator_reaches_the_goal_at_the_optimum(goal_slack):
     demonstrator = NavigationDemonstrator(seed=0)
-    row = goal_slack.summary(goal_slack.play(demonstrator, demonstrator.reset, 6, seed=0), minimum_steps_to_goal())
+    episodes = goal_slack.play(lambda obs, _: demonstrator(obs), demonstrator.reset, 6, seed=0)
+    row = goal_slack.summary(episodes, minimum_steps_to_goal())
     assert row["success_rate"] == 1.0 and row["success_lengths"] == {"26": 6}
     assert row["mean_x_steps_lost"] == 0.0 and row["mean_x_at_bound"] == 1.0
     assert all(share == 1.0 for share in row["share_within_slack"].values())
@@ -23,7 +24,7 @@ def test_the_demonstrator_reaches_the_goal_at_the_optimum(goal_slack):
 def test_an_x_action_just_inside_the_bound_costs_a_step_that_half_a_step_of_slack_gives_back(goal_slack):
     # 1 % below the bound on each of the 26 steps: 0.26 of a step short, so the 27th step is needed.
     demonstrator = NavigationDemonstrator(seed=0)
-    episodes = goal_slack.play(lambda obs: demonstrator(obs) * np.array([0.99, 1.0]), demonstrator.reset, 4, seed=0)
+    episodes = goal_slack.play(lambda obs, _: demonstrator(obs) * np.array([0.99, 1.0]), demonstrator.reset, 4, seed=0)
     row = goal_slack.summary(episodes, minimum_steps_to_goal())
     assert row["success_rate"] == 1.0 and row["success_lengths"] == {"27": 4}
     assert row["mean_x_steps_lost"] == pytest.approx(0.26) and row["mean_x_at_bound"] == 0.0
