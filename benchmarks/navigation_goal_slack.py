@@ -25,8 +25,8 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from navigation_slow_noisy import stochastic_actor
-from navigation_tables import ENV_ID, MISSING, QUICK, Variant, run_arguments, run_spec, table_variants
+from navigation_slow_noisy import stochastic_actor, train_as_the_tables
+from navigation_tables import ENV_ID, MISSING, QUICK, Variant, table_variants
 from results_io import RESULTS, run_metadata, write_report
 from sb3_coql.datasets.navigation import NAVIGATION_OPT
 from sb3_coql.envs.navigation import (
@@ -110,19 +110,6 @@ def summary(episodes: list[dict[str, Any]], optimum_steps: int) -> dict[str, Any
     }
 
 
-def train(variant: Variant, seed: int):
-    """One model as the navigation tables train it on nav-opt (zoo config, quick budget)."""
-    import torch as th
-
-    import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
-    from sb3_coql import ALGORITHMS
-
-    th.set_num_threads(1)
-    spec = run_spec(variant, NAVIGATION_OPT, seed, QUICK)
-    model = ALGORITHMS[variant.algo]("MlpPolicy", ENV_ID, dataset=NAVIGATION_OPT, seed=seed, **run_arguments(spec))
-    return model.learn(spec["steps"])
-
-
 def model_episodes(model, n_episodes: int, seed: int) -> list[dict[str, Any]]:
     """A model's episodes with the stochastic selection (the tables' protocol), its chunk state carried."""
     return play(*stochastic_actor(model), n_episodes, seed)
@@ -167,6 +154,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=SEED)
     args = parser.parse_args(argv)
+    import torch as th
+
+    th.set_num_threads(1)
     optimum_steps = minimum_steps_to_goal()
     demonstrator = NavigationDemonstrator(seed=args.seed)
     rows = [
@@ -176,7 +166,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         )
     ]
     for label, variant in models():
-        model = train(variant, args.seed)
+        model = train_as_the_tables(variant, NAVIGATION_OPT, args.seed)
         rows.append((label, summary(model_episodes(model, N_EPISODES, args.seed), optimum_steps)))
         print(label, rows[-1][1], flush=True)
     report = {

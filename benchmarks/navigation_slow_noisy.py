@@ -189,18 +189,25 @@ def play_model(model, n_episodes: int, seed: int) -> dict[str, Any]:
     return run_episodes(*stochastic_actor(model), n_episodes, seed)
 
 
-def train_bc(chunk_size: int, seed: int, dataset: str = NAVIGATION_SLOW_NOISY, **arguments: Any):
-    """DiffusionBC as the navigation tables train it (zoo config, quick budget); ``arguments`` override it."""
-    import sb3_coql  # noqa: F401
-    from navigation_tables import QUICK, Variant, run_arguments, run_spec
-    from sb3_coql import DiffusionBC
+def train_as_the_tables(variant, dataset: str, seed: int, **arguments: Any):
+    """One model as the navigation tables train it (zoo config, quick budget); ``arguments`` override them."""
+    import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
+    from navigation_tables import QUICK, run_arguments, run_spec
+    from sb3_coql import ALGORITHMS
 
-    chunking = {"chunk_size": chunk_size, "n_action_steps": CHUNK_REPLAN_STEPS} if chunk_size > 1 else {}
-    spec = run_spec(Variant("BC", "diffusion_bc", **chunking), dataset, seed, QUICK)
-    model = DiffusionBC(
+    spec = run_spec(variant, dataset, seed, QUICK)
+    model = ALGORITHMS[variant.algo](
         "MlpPolicy", NAVIGATION_ENV_ID, dataset=dataset, seed=seed, **{**run_arguments(spec), **arguments}
     )
     return model.learn(spec["steps"])
+
+
+def train_bc(chunk_size: int, seed: int, dataset: str = NAVIGATION_SLOW_NOISY, **arguments: Any):
+    """DiffusionBC as the navigation tables train it (zoo config, quick budget); ``arguments`` override it."""
+    from navigation_tables import Variant
+
+    chunking = {"chunk_size": chunk_size, "n_action_steps": CHUNK_REPLAN_STEPS} if chunk_size > 1 else {}
+    return train_as_the_tables(Variant("BC", "diffusion_bc", **chunking), dataset, seed, **arguments)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
