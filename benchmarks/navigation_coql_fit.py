@@ -53,8 +53,11 @@ N_EPISODES = 50
 OUTPUT = NAVIGATION_RESULTS / "coql_fit"
 
 
-def evaluate(model, seed: int, n_action_samples: int | None = None) -> dict[str, float]:
-    """``N_EPISODES`` episodes with the stochastic selection, over ``n_action_samples`` candidates if given."""
+def evaluate(
+    model, seed: int, n_action_samples: int | None = None, n_episodes: int = N_EPISODES, deterministic: bool = False
+) -> dict[str, float]:
+    """``n_episodes`` episodes with the stochastic selection (the arg-max if ``deterministic``), over
+    ``n_action_samples`` candidates if given, and where each episode ended."""
     import gymnasium as gym
     from stable_baselines3.common.monitor import Monitor
 
@@ -74,7 +77,7 @@ def evaluate(model, seed: int, n_action_samples: int | None = None) -> dict[str,
     try:
         env = Monitor(gym.make(ENV_ID))
         env.reset(seed=seed + 1000)
-        result = evaluate_with_success(model, env, N_EPISODES, deterministic=False, callback=record_end)
+        result = evaluate_with_success(model, env, n_episodes, deterministic=deterministic, callback=record_end)
     finally:
         if saved is not None:
             policy.n_action_samples = saved
