@@ -124,6 +124,12 @@ def raw_speed(model, observations: np.ndarray) -> float:
     return float(np.linalg.norm(actions, axis=-1).mean())
 
 
+def fixed_transitions(data, size: int = PROBE_BATCH) -> tuple[np.ndarray, np.ndarray]:
+    """The same ``size`` of the dataset's transitions for every model: (observations, actions in the env's units)."""
+    rows = np.random.default_rng(7).choice(len(data.actions), size=min(size, len(data.actions)), replace=False)
+    return data.observations[rows], data.actions[rows]
+
+
 def train_and_probe(variant: Variant, dataset: str, seed: int) -> dict[str, Any]:
     import gymnasium as gym
     import torch as th
@@ -141,8 +147,7 @@ def train_and_probe(variant: Variant, dataset: str, seed: int) -> dict[str, Any]
     start = time.perf_counter()
     model.learn(spec["steps"])
     train_seconds = time.perf_counter() - start
-    rows = np.random.default_rng(7).choice(len(data.actions), size=min(PROBE_BATCH, len(data.actions)), replace=False)
-    observations, actions = data.observations[rows], data.actions[rows]
+    observations, actions = fixed_transitions(data)
     return {
         "configuration": variant.label,
         "variant": variant.key,

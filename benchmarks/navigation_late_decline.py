@@ -36,7 +36,7 @@ import numpy as np
 import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from navigation_coql_fit import denoising_error, evaluate
+from navigation_coql_fit import denoising_error, evaluate, fixed_transitions
 from navigation_coql_stability import weight_statistics
 from navigation_slow_noisy import OUTCOMES
 from navigation_tables import (
@@ -47,7 +47,6 @@ from navigation_tables import (
     IDQL,
     NAVIGATION_RESULTS,
     missing_runs,
-    run_name,
     run_spec,
     short_name,
     train_and_evaluate,
@@ -55,7 +54,7 @@ from navigation_tables import (
 from results_io import run_metadata, write_report
 from sb3_coql.common.selection import selection_probabilities
 from sb3_coql.files import atomic_write_text
-from selection_scale import probe_scores
+from selection_scale import effective_candidates, probe_scores
 
 DATASET = "navigation/slow-noisy-v1"
 VARIANTS = (COQL, COQL_NO_CONSISTENT_CRITIC, IDQL)
@@ -64,7 +63,7 @@ DEFAULT_VARIANTS = (COQL.label, IDQL.label)
 SEEDS = (2,)
 N_PROBE_EPISODES = 20
 N_PROBE_STATES = 256
-PROBE_BATCH = 4096
+PROBE_BATCH = 4096  # the weights' window batch; the data batch is navigation_coql_fit's, of the same size
 OUTPUT = NAVIGATION_RESULTS / "late_decline"
 TABLE_RUNS = NAVIGATION_RESULTS / "single" / "runs"
 
@@ -91,9 +90,10 @@ def selection_sharpness(model, observations: np.ndarray) -> dict[str, float]:
     the arg-max (max Q - E_p[Q]) and the spread of Q over the candidates, each averaged over the states."""
     policy = model.policy
     scores = probe_scores(model, observations).double()
-    probabilities = selection_probabilities(scores, policy.selection_temperature, policy.standardize_selection)
+    temperature, standardize = policy.selection_temperature, policy.standardize_selection
+    probabilities = selection_probabilities(scores, temperature, standardize)
     return {
-        "effective_candidates": float((1.0 / probabilities.pow(2).sum(dim=1)).mean()),
+        "effective_candidates": float(effective_candidates(scores, temperature, standardize).mean()),
         "n_candidates": int(scores.shape[1]),
         "q_given_up": float((scores.max(dim=1).values - (probabilities * scores).sum(dim=1)).mean()),
         "q_spread": float(scores.std(dim=1).mean()),
@@ -111,14 +111,10 @@ class DeclineProbe:
         self.window_batch = None
 
     def _fixed_data(self, model) -> tuple[np.ndarray, np.ndarray]:
-        """One fixed batch of the dataset's transitions (observations, actions in the env's units)."""
         if self.data is None:
             from sb3_coql.datasets import load_offline_data
 
-            data = load_offline_data(self.dataset, model.observation_space, model.action_space)
-            rows = np.random.default_rng(7).choice(len(data.actions), size=min(PROBE_BATCH, len(data.actions)),
-                                                   replace=False)
-            self.data = (data.observations[rows], data.actions[rows])
+            self.data = fixed_transitions(load_offline_data(self.dataset, model.observation_space, model.action_space))
         return self.data
 
     def __call__(self, model) -> None:
@@ -149,8 +145,7 @@ class DeclineProbe:
 
 def same_as_table(run: dict[str, Any]) -> str:
     """Whether the probed run's curve is the full-budget table's run of the same spec and seed, point for point."""
-    path = TABLE_RUNS / run_name(next(v for v in VARIANTS if v.key == run["variant"]), run["dataset"], run["seed"],
-                                 FULL.name)
+    path = TABLE_RUNS / run["name"]  # the probe's runs are named as the table's (run_name)
     if not path.exists():
         return "no table run to compare"
     table = json.loads(path.read_text())["curve"]

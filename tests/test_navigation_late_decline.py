@@ -24,28 +24,26 @@ def probe_draws(model) -> None:
     th.rand(3), np.random.rand(3), random.random()
 
 
-@pytest.mark.parametrize("kept", [True, False])
-def test_a_probe_inside_random_state_kept_leaves_the_run_as_it_was(late_decline, good_bad_env, good_bad_dataset, kept):
+def test_a_probe_inside_random_state_kept_leaves_the_run_as_it_was(late_decline, good_bad_env, good_bad_dataset):
     observations = np.random.default_rng(0).uniform(-1, 1, size=(8, 2)).astype(np.float32)
 
-    def run(probe: bool) -> tuple[np.ndarray, th.Tensor]:
+    def run(probe: str | None) -> tuple[np.ndarray, th.Tensor]:
         model = make_model(CoQL, good_bad_env, good_bad_dataset)
         model.learn(10)
         model.predict(observations, deterministic=False)
-        if probe:
-            if kept:
-                with late_decline.random_state_kept(model.policy):
-                    probe_draws(model)
-            else:
+        if probe == "kept":
+            with late_decline.random_state_kept(model.policy):
                 probe_draws(model)
+        elif probe == "bare":
+            probe_draws(model)
         model.learn(10, reset_num_timesteps=False)
         actions, _ = model.predict(observations, deterministic=False)
         return actions, th.cat([p.detach().flatten() for p in model.policy.parameters()])
 
-    actions, parameters = run(probe=False)
-    probed_actions, probed_parameters = run(probe=True)
-    if kept:
-        np.testing.assert_array_equal(probed_actions, actions)
-        assert th.equal(probed_parameters, parameters)
-    else:  # the control: without it the same probe changes what the run does next
-        assert not (np.array_equal(probed_actions, actions) and th.equal(probed_parameters, parameters))
+    actions, parameters = run(None)
+    kept_actions, kept_parameters = run("kept")
+    np.testing.assert_array_equal(kept_actions, actions)
+    assert th.equal(kept_parameters, parameters)
+    # The control: without it the same probe changes what the run does next.
+    bare_actions, bare_parameters = run("bare")
+    assert not (np.array_equal(bare_actions, actions) and th.equal(bare_parameters, parameters))
