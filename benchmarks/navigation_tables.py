@@ -1,5 +1,7 @@
 """The navigation tables (issue 13): every configuration x dataset x seed trained offline on the four navigation
-datasets and evaluated on ``sb3_coql/Navigation-v0`` under one protocol, with learning curves and 95% intervals.
+datasets and evaluated under one protocol, with learning curves and 95% intervals, in the env each dataset was
+recorded in: ``sb3_coql/Navigation-v0`` for ``navigation/*-v1`` (the tables' datasets), ``sb3_coql/Navigation-v1``
+(the goal disc with half a step of slack) for ``navigation/*-v2`` (``--datasets``).
 
 Tables (``--table``):
 
@@ -21,8 +23,8 @@ Tables (``--table``):
 
 Protocol, the same for every run (one function, :func:`train_and_evaluate`, trains every run of every table):
 
-- hyperparameters from ``sb3_coql/zoo/configs/<algo>.yml`` (``load_hyperparameters``, the Navigation-v0 entry); the
-  actor's cosine learning-rate decay (IQL, IDQL, DiffusionBC) spans the run's budget, whatever it is;
+- hyperparameters from ``sb3_coql/zoo/configs/<algo>.yml`` (``load_hyperparameters``, the dataset's env's entry);
+  the actor's cosine learning-rate decay (IQL, IDQL, DiffusionBC) spans the run's budget, whatever it is;
 - SB3's ``EvalCallback`` (``deterministic=False``) evaluates every ``eval_freq`` gradient steps on a
   ``Monitor``-wrapped env seeded once at ``seed + 1000``, reading success from ``info["is_success"]``: the curve;
 - selection is the paper's stochastic energy-based one (``deterministic=False``: a softmax over Q of the N
@@ -85,6 +87,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from curves import CurveCallback
 from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
+# The env of the tables' datasets (navigation/*-v1); a run trains, is evaluated and takes its zoo entry in the env
+# its dataset was recorded in (env_id_for: version 1 of the env for navigation/*-v2).
 ENV_ID = "sb3_coql/Navigation-v0"
 DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
 SWEEP_DATASET = "navigation/noisy-v1"
@@ -222,6 +226,13 @@ def algorithm_class(algo: str) -> type:
     return ALGORITHMS[algo]
 
 
+def env_id_for(dataset: str) -> str:
+    """The env ``dataset`` was recorded in: where its runs train and are evaluated, and whose zoo entry they take."""
+    from sb3_coql.datasets.navigation import navigation_env_id
+
+    return navigation_env_id(dataset)
+
+
 def class_default(algo: str, name: str) -> Any:
     """The default of the algorithm's constructor argument ``name`` (DiffusionQL's eta 1, EDP's 2: their authors'
     locomotion values)."""
@@ -229,11 +240,11 @@ def class_default(algo: str, name: str) -> Any:
 
 
 def zoo_value(algo: str, name: str, dataset: str) -> Any:
-    """A hyperparameter as a navigation run on ``dataset`` gets it: the zoo config's Navigation-v0 entry (with its
-    ``per_dataset`` values), else the class default."""
+    """A hyperparameter as a navigation run on ``dataset`` gets it: the zoo config's entry for the dataset's env
+    (with its ``per_dataset`` values), else the class default."""
     from sb3_coql.common.hyperparameters import load_hyperparameters
 
-    _, hyperparameters = load_hyperparameters(algo, ENV_ID, dataset=dataset)
+    _, hyperparameters = load_hyperparameters(algo, env_id_for(dataset), dataset=dataset)
     return hyperparameters.get(name, class_default(algo, name))
 
 
@@ -344,13 +355,14 @@ def best_evaluation(curve: dict[str, list]) -> dict[str, Any] | None:
 
 
 def run_arguments(spec: dict[str, Any]) -> dict[str, Any]:
-    """The constructor arguments of a run: the zoo config's Navigation-v0 entry, the variant's and the chunking."""
+    """The constructor arguments of a run: the zoo config's entry for its dataset's env, the variant's and the
+    chunking."""
     import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
     from sb3_coql import ALGORITHMS
     from sb3_coql.common.hyperparameters import load_hyperparameters, without_online_settings
 
     # Offline runs: the zoo entry's fine-tuning settings change nothing, so they neither enter nor invalidate a run.
-    _, hyperparameters = load_hyperparameters(spec["algo"], ENV_ID, dataset=spec["dataset"])
+    _, hyperparameters = load_hyperparameters(spec["algo"], env_id_for(spec["dataset"]), dataset=spec["dataset"])
     hyperparameters = without_online_settings(hyperparameters)
     parameters = inspect.signature(ALGORITHMS[spec["algo"]]).parameters
     if "actor_lr_decay" in parameters and {**hyperparameters, **spec["arguments"]}.get(
@@ -387,13 +399,14 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     spec, seed, steps = job["spec"], job["spec"]["seed"], job["spec"]["steps"]
     algorithm = ALGORITHMS[spec["algo"]]
     arguments = run_arguments(spec)
-    env = gym.make(ENV_ID)
+    env_id = env_id_for(spec["dataset"])
+    env = gym.make(env_id)
     data = load_offline_data(spec["dataset"], env.observation_space, env.action_space)
     # Filtered BC trains on the best episodes; the demonstrations row stays the whole dataset.
     training_data = data if spec.get("top_fraction") is None else top_episodes(data, spec["top_fraction"])
     model = algorithm("MlpPolicy", env, dataset=training_data, seed=seed, device=job["device"], **arguments)
 
-    eval_env = DummyVecEnv([lambda: Monitor(gym.make(ENV_ID))])
+    eval_env = DummyVecEnv([lambda: Monitor(gym.make(env_id))])
     eval_env.seed(seed + 1000)
     with tempfile.TemporaryDirectory(prefix="navigation_eval_") as log_dir:
         # A diagnosis's extra measurement at every evaluation (benchmarks/navigation_coql_stability.py).
@@ -409,7 +422,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
 
     final, start = {}, time.perf_counter()
     for name, deterministic in (("stochastic", False), ("argmax", True)):
-        final_env = Monitor(gym.make(ENV_ID))
+        final_env = Monitor(gym.make(env_id))
         final_env.reset(seed=seed + 1000)
         result = evaluate_with_success(model, final_env, spec["n_final_episodes"], deterministic=deterministic)
         final[name] = {
@@ -438,7 +451,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         "spec": spec,
         "selection": selection,
         "hyperparameters": recorded_arguments(arguments),
-        "hyperparameter_source": f"sb3_coql/zoo/configs/{spec['algo']}.yml[{ENV_ID}]",
+        "hyperparameter_source": f"sb3_coql/zoo/configs/{spec['algo']}.yml[{env_id}]",
         "device": str(model.device),
         "train_seconds": round(learn_seconds - callback.eval_seconds, 1),
         "eval_seconds": round(callback.eval_seconds + final_seconds, 1),
@@ -800,7 +813,7 @@ def demonstrations(runs: Sequence[dict], datasets: Sequence[str]) -> dict[str, d
             import sb3_coql  # noqa: F401
             from sb3_coql.datasets import load_offline_data
 
-            env = gym.make(ENV_ID)
+            env = gym.make(env_id_for(dataset))
             rows[dataset] = demonstration_summary(load_offline_data(dataset, env.observation_space, env.action_space))
         except Exception as error:  # a report of the runs present must not fail on a dataset not stored here
             print(f"no demonstrations row for {dataset}: {error}", flush=True)
@@ -954,6 +967,16 @@ def decay_text(runs: Sequence[dict], variants: Sequence[Variant]) -> str:
     return "the actor's learning rate decays (cosine) over the run for " + ", ".join(labels) + " only"
 
 
+def evaluation_envs_text(datasets: Sequence[str]) -> str:
+    """The env(s) a table's runs are evaluated in, for its header: each dataset's own (``env_id_for``)."""
+    by_env: dict[str, list[str]] = {}
+    for dataset in datasets:
+        by_env.setdefault(env_id_for(dataset), []).append(dataset)
+    if len(by_env) == 1:
+        return f"`{next(iter(by_env))}`"
+    return ", ".join(f"`{env_id}` ({', '.join(names)})" for env_id, names in by_env.items())
+
+
 def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Variant], figure: Path) -> list[str]:
     budget, datasets = report["budget"], report["datasets"]
     cells, demos = report["cells"], report["demonstrations"]
@@ -964,7 +987,8 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
         f"{budget['name']} budget: {budget['steps']} gradient steps per run, zoo-config hyperparameters "
         f"(`sb3_coql/zoo/configs/<algo>.yml`; {decay_text(runs, variants)}), "
         + chunking_text(chunking)
-        + f"; seeds {list(budget['seeds'])}. Evaluation on `{ENV_ID}` (env seeded once at seed + 1000): the curve "
+        + f"; seeds {list(budget['seeds'])}. Evaluation on {evaluation_envs_text(datasets)} (env seeded once at "
+        "seed + 1000): the curve "
         f"every {budget['eval_freq']} steps on {budget['n_eval_episodes']} episodes (SB3's `EvalCallback`), the final "
         f"evaluations on {budget['n_final_episodes']} episodes each. Cells: mean over seeds [{CONFIDENCE:.0%} "
         f"stratified-bootstrap confidence interval, rliable] (number of seeds); demonstrations: the dataset's own "

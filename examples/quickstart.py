@@ -13,8 +13,8 @@ def main() -> None:
     parser.add_argument("--save", default="coql_nav", help="where to save the model")
     args = parser.parse_args()
 
-    env = gym.make("sb3_coql/Navigation-v0")
-    model = CoQL("MlpPolicy", env, dataset="navigation/noisy-v1", verbose=1, seed=0)
+    env = gym.make("sb3_coql/Navigation-v1")
+    model = CoQL("MlpPolicy", env, dataset="navigation/noisy-v2", verbose=1, seed=0)
     model.learn(total_timesteps=args.steps, progress_bar=True)
 
     obs, _ = env.reset(seed=0)

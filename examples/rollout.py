@@ -15,7 +15,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("model", help="path of a model saved with model.save()")
     parser.add_argument("--algo", default="coql", choices=sorted(ALGORITHMS), help="algorithm that saved it")
-    parser.add_argument("--env", default="sb3_coql/Navigation-v0", help="registered environment id")
+    parser.add_argument("--env", default="sb3_coql/Navigation-v1", help="registered environment id")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--video-folder", default=None, help="record every episode as mp4 into this folder")

@@ -14,13 +14,13 @@ from sb3_coql.common.evaluation import evaluate_with_success
 from sb3_coql.common.hyperparameters import load_hyperparameters
 from sb3_coql.datasets import load_offline_data
 
-ENV_ID = "sb3_coql/Navigation-v0"
+ENV_ID = "sb3_coql/Navigation-v1"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--algo", default="coql", choices=sorted(ALGORITHMS))
-    parser.add_argument("--dataset", default="navigation/noisy-v1", help="Minari id (built locally when missing)")
+    parser.add_argument("--dataset", default="navigation/noisy-v2", help="Minari id (built locally when missing)")
     parser.add_argument(
         "--steps", type=int, default=None, help="gradient steps (default: the zoo config's n_timesteps)"
     )

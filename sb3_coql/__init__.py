@@ -1,7 +1,7 @@
 """sb3-coql: offline reinforcement learning with diffusion policies for Stable-Baselines3."""
 
 import sb3_coql.datasets  # registers the buildable navigation and bandit datasets
-import sb3_coql.envs  # noqa: F401  (registers sb3_coql/Navigation-v0 and sb3_coql/Bandit-v0)
+import sb3_coql.envs  # noqa: F401  (registers sb3_coql/Navigation-v0, -v1 and sb3_coql/Bandit-v0)
 from sb3_coql.coql import CoQL
 from sb3_coql.diffusion_bc import DiffusionBC
 from sb3_coql.diffusion_ql import DiffusionQL

@@ -1,4 +1,4 @@
-"""Tests of the navigation environment, its scripted demonstrator and the four navigation Minari datasets."""
+"""Tests of the navigation environment (both versions), its scripted demonstrator and the navigation Minari datasets."""
 
 import gymnasium as gym
 import numpy as np
@@ -12,16 +12,19 @@ from sb3_coql.datasets.navigation import (
     NAVIGATION_NOISY,
     NAVIGATION_OPT,
     NAVIGATION_SLOW,
+    NAVIGATION_V2_DATASET_IDS,
     SLOW_SPEEDS,
     build_navigation_dataset,
+    navigation_env_id,
     summarize_navigation_dataset,
 )
 from sb3_coql.datasets.registry import get_dataset_builder
-from sb3_coql.envs import NAVIGATION_ENV_ID
+from sb3_coql.envs import NAVIGATION_ENV_ID, NAVIGATION_V1_ENV_ID
 from sb3_coql.envs.navigation import (
     COLLISION_REWARD,
     GOAL_POSITION,
     GOAL_RADIUS,
+    GOAL_SLACK_STEPS,
     MAX_EPISODE_STEPS,
     MAX_SPEED,
     SLIT_CENTERS_Y,
@@ -32,6 +35,7 @@ from sb3_coql.envs.navigation import (
     NavigationDemonstrator,
     NavigationEnv,
     first_contact,
+    goal_slack_steps,
     minimum_steps_to_goal,
     optimal_return,
 )
@@ -247,6 +251,54 @@ def test_no_episode_reaches_the_goal_faster_than_the_demonstrator():
         assert info["is_success"] and len(rewards) == bound and sum(rewards) == optimal_return()
 
 
+def _demonstration_length(env: gym.Env, slit: int, x_speed: float = 1.0) -> int:
+    """Steps the noiseless demonstrator takes to the goal through ``slit``, its x action scaled by ``x_speed``."""
+    demonstrator = NavigationDemonstrator()
+    demonstrator.reset(slit=slit)
+    obs, _ = env.reset(seed=0)
+    length, done = 0, False
+    while not done:
+        action = demonstrator(obs) * np.array([x_speed, 1.0], dtype=np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        length, done = length + 1, terminated or truncated
+    assert info["is_success"]
+    return length
+
+
+@pytest.mark.parametrize("env_id, slack", [(NAVIGATION_ENV_ID, 0.0), (NAVIGATION_V1_ENV_ID, GOAL_SLACK_STEPS)])
+def test_env_versions_share_the_optimum_and_differ_only_in_its_slack(env_id, slack):
+    env = gym.make(env_id)
+    radius = env.unwrapped.goal_radius
+    assert minimum_steps_to_goal(radius) == 26 and optimal_return(radius) == optimal_return() == -25.0
+    assert goal_slack_steps(radius) == pytest.approx(slack)
+    for slit in range(len(SLIT_CENTERS_Y)):
+        assert _demonstration_length(env, slit) == 26
+        # x at 0.99 of the bound loses a quarter of a step over the episode: a 27th step without slack, none with.
+        assert _demonstration_length(env, slit, x_speed=0.99) == (26 if slack >= 0.25 else 27)
+
+
+def test_goal_radius_must_leave_the_disc_clear_of_the_wall():
+    for radius in (0.0, -0.1, GOAL_POSITION[0]):
+        with pytest.raises(ValueError, match="goal_radius must be in"):
+            NavigationEnv(goal_radius=radius)
+
+
+def test_v2_datasets_are_recorded_in_the_slack_env_and_nav_opt_keeps_its_episodes(minari_dir):
+    assert {navigation_env_id(d) for d in NAVIGATION_DATASET_IDS} == {NAVIGATION_ENV_ID}
+    assert {navigation_env_id(d) for d in NAVIGATION_V2_DATASET_IDS} == {NAVIGATION_V1_ENV_ID}
+    with pytest.raises(ValueError, match=r"Unknown navigation dataset 'navigation/opt-v3'.*navigation/opt-v2"):
+        navigation_env_id("navigation/opt-v3")
+    v1 = build_navigation_dataset(NAVIGATION_OPT, n_episodes=4, seed=0)
+    v2 = build_navigation_dataset(NAVIGATION_OPT.replace("-v1", "-v2"), n_episodes=4, seed=0)
+    assert v2.recover_environment().spec.id == NAVIGATION_V1_ENV_ID
+    assert v2.recover_environment(eval_env=True).unwrapped.goal_radius == GOAL_RADIUS + GOAL_SLACK_STEPS * MAX_SPEED
+    # The optimal demonstrations are the same 26 steps in both versions: the slack changes no optimal episode.
+    for a, b in zip(v1.iterate_episodes(), v2.iterate_episodes(), strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        assert len(b) == 26
+
+
 def test_retired_v0_ids_name_their_replacement(minari_dir):
     env = gym.make(NAVIGATION_ENV_ID)
     for dataset_id in NAVIGATION_DATASET_IDS:
@@ -257,7 +309,7 @@ def test_retired_v0_ids_name_their_replacement(minari_dir):
 
 
 def test_all_datasets_registered_with_builders(minari_dir):
-    for dataset_id in NAVIGATION_DATASET_IDS:
+    for dataset_id in NAVIGATION_DATASET_IDS + NAVIGATION_V2_DATASET_IDS:
         assert callable(get_dataset_builder(dataset_id))
     dataset = get_dataset_builder(NAVIGATION_OPT)()
     assert dataset.total_episodes == DEFAULT_N_EPISODES

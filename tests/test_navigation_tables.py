@@ -336,3 +336,17 @@ def test_coql_weights_table_compares_forward_weights_with_the_papers_coql_and_id
     lines = tables.comparison_lines(list(rows.values()))
     expected = "| nav-noisy | H = 1, k = 1 | CoQL, forward weights vs CoQL | success rate | 0.95"
     assert any(line.startswith(expected) for line in lines)
+
+
+def test_a_v2_dataset_runs_in_its_own_env_version_with_the_v1_datasets_settings():
+    assert tables.env_id_for("navigation/opt-v1") == tables.ENV_ID == "sb3_coql/Navigation-v0"
+    assert tables.env_id_for("navigation/opt-v2") == "sb3_coql/Navigation-v1"
+    for variant in tables.table_variants("single"):
+        for name in ("opt", "noisy", "slow", "slow-noisy"):
+            v1, v2 = (tables.run_spec(variant, f"navigation/{name}-{version}", 0, BUDGET) for version in ("v1", "v2"))
+            # Every configuration trains alike on both versions (per-dataset etas included): only the env differs.
+            assert tables.run_arguments(v1) == tables.run_arguments(v2), (variant.label, name)
+    assert tables.evaluation_envs_text(["navigation/opt-v1", "navigation/noisy-v1"]) == "`sb3_coql/Navigation-v0`"
+    assert tables.evaluation_envs_text(["navigation/opt-v1", "navigation/opt-v2"]) == (
+        "`sb3_coql/Navigation-v0` (navigation/opt-v1), `sb3_coql/Navigation-v1` (navigation/opt-v2)"
+    )

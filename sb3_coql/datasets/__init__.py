@@ -26,7 +26,7 @@ from sb3_coql.datasets.d4rl import (
 )
 from sb3_coql.datasets.filtering import EpisodeSelection, FilteredOfflineData, top_episodes
 from sb3_coql.datasets.loading import load_offline_data
-from sb3_coql.datasets.navigation import NAVIGATION_DATASET_IDS
+from sb3_coql.datasets.navigation import NAVIGATION_DATASET_IDS, NAVIGATION_V2_DATASET_IDS, navigation_env_id
 from sb3_coql.datasets.offline_data import DatasetError, DatasetSource, OfflineData
 from sb3_coql.datasets.registry import (
     DatasetBuilder,
@@ -42,6 +42,7 @@ __all__ = [
     "BANDIT_GAUSSIAN",
     "D4RL_REFERENCE_SCORES",
     "NAVIGATION_DATASET_IDS",
+    "NAVIGATION_V2_DATASET_IDS",
     "QUALITIES",
     "SIZES",
     "DatasetBuilder",
@@ -63,6 +64,7 @@ __all__ = [
     "list_buildable_datasets",
     "load_offline_data",
     "make_d4rl_env",
+    "navigation_env_id",
     "reference_scores",
     "register_dataset_builder",
     "resolve_env",

@@ -1,4 +1,8 @@
-"""Builds the four navigation datasets of the paper (opt, noisy, slow, slow-noisy) as local Minari datasets."""
+"""
+Builds the four navigation datasets of the paper (opt, noisy, slow, slow-noisy) as local Minari datasets, in two
+versions: ``navigation/<name>-v1`` recorded in ``sb3_coql/Navigation-v0`` (the goal disc leaves the optimum no
+slack) and ``navigation/<name>-v2`` in ``sb3_coql/Navigation-v1`` (half a step of slack, the same optimum).
+"""
 
 import functools
 import warnings
@@ -10,7 +14,7 @@ import minari
 import numpy as np
 
 from sb3_coql.datasets.registry import register_dataset_builder, retire_dataset_id, staged_dataset_build
-from sb3_coql.envs import NAVIGATION_ENV_ID
+from sb3_coql.envs import NAVIGATION_ENV_ID, NAVIGATION_V1_ENV_ID
 from sb3_coql.envs.navigation import NavigationDemonstrator
 
 # Std of the Gaussian noise added to each component of every demonstrator action (actions lie in [-1, 1]).
@@ -68,6 +72,29 @@ _SPECS: dict[str, _DatasetSpec] = {
 }
 
 NAVIGATION_DATASET_IDS: tuple[str, ...] = tuple(_SPECS)
+# The same four datasets recorded in version 1 of the env, whose goal disc leaves a policy half a step of slack.
+NAVIGATION_V2_DATASET_IDS: tuple[str, ...] = tuple(dataset_id.replace("-v1", "-v2") for dataset_id in _SPECS)
+# The env each dataset version was recorded in, and is evaluated in.
+_ENV_IDS = {"v1": NAVIGATION_ENV_ID, "v2": NAVIGATION_V1_ENV_ID}
+_SPECS.update(
+    {
+        v2_id: _DatasetSpec(spec.noisy, spec.slow, f"{spec.description} Recorded in {NAVIGATION_V1_ENV_ID}.")
+        for v2_id, spec in zip(NAVIGATION_V2_DATASET_IDS, list(_SPECS.values()), strict=True)
+    }
+)
+
+
+def navigation_env_id(dataset_id: str) -> str:
+    """
+    The env a navigation dataset was recorded in, which its policies are evaluated in.
+
+    :param dataset_id: one of ``NAVIGATION_DATASET_IDS`` or ``NAVIGATION_V2_DATASET_IDS``
+    :raises ValueError: for any other id
+    """
+    if dataset_id not in _SPECS:
+        known = NAVIGATION_DATASET_IDS + NAVIGATION_V2_DATASET_IDS
+        raise ValueError(f"Unknown navigation dataset {dataset_id!r}; choose one of {known}")
+    return _ENV_IDS[dataset_id.rsplit("-", 1)[1]]
 
 
 def _rollout_return(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], seed: int) -> float:
@@ -82,16 +109,17 @@ def _rollout_return(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], se
 
 
 @functools.cache
-def reference_scores() -> tuple[float, float]:
+def reference_scores(env_id: str = NAVIGATION_ENV_ID) -> tuple[float, float]:
     """
-    Returns used by ``minari.get_normalized_score``, the same for every navigation dataset so that their
-    normalized scores compare (computed once per process).
+    Returns used by ``minari.get_normalized_score``, the same for every navigation dataset of one env version so
+    that their normalized scores compare (computed once per process).
 
+    :param env_id: the env version the datasets are recorded in
     :return: ``(ref_min_score, ref_max_score)``: the mean return of a uniform random policy over
         ``N_REFERENCE_EPISODES`` episodes (seeded with ``REFERENCE_SEED``), and the return of the noiseless
         full-speed demonstrator (deterministic, and the same through either slit by symmetry)
     """
-    env = gym.make(NAVIGATION_ENV_ID)
+    env = gym.make(env_id)
     action_rng = np.random.default_rng(REFERENCE_SEED)
     action_low, action_high = env.action_space.low, env.action_space.high
 
@@ -117,13 +145,12 @@ def build_navigation_dataset(
     one stays until the new one is whole, and a build killed midway leaves no dataset under the id
     (``staged_dataset_build``). The same arguments give identical arrays.
 
-    :param dataset_id: one of ``NAVIGATION_DATASET_IDS``
+    :param dataset_id: one of ``NAVIGATION_DATASET_IDS`` or ``NAVIGATION_V2_DATASET_IDS``
     :param n_episodes: number of episodes to record
     :param seed: seeds the episode resets, the slit choices, the action noise and the speeds
     :return: the stored dataset, with ``info["is_success"]`` and ``info["collision"]`` recorded at every step
     """
-    if dataset_id not in _SPECS:
-        raise ValueError(f"Unknown navigation dataset {dataset_id!r}; choose one of {NAVIGATION_DATASET_IDS}")
+    env_id = navigation_env_id(dataset_id)
     spec = _SPECS[dataset_id]
 
     # Independent streams, so that e.g. the noisy and the opt datasets of one seed share their slit choices.
@@ -133,11 +160,11 @@ def build_navigation_dataset(
     noise_rng = np.random.default_rng(noise_seq)
     speed_rng = np.random.default_rng(speed_seq)
 
-    ref_min_score, ref_max_score = reference_scores()
+    ref_min_score, ref_max_score = reference_scores(env_id)
     # The collector keeps its episodes in a temporary folder of MINARI_DATASETS_PATH: made inside the staging root,
     # a killed build leaves it there too, never among the datasets.
     with staged_dataset_build(dataset_id, replace=True):
-        collector = minari.DataCollector(gym.make(NAVIGATION_ENV_ID), record_infos=True)
+        collector = minari.DataCollector(gym.make(env_id), record_infos=True)
         low, high = collector.action_space.low, collector.action_space.high
         for episode in range(n_episodes):
             observation, _ = collector.reset(seed=reset_seeds[episode])
@@ -161,7 +188,7 @@ def build_navigation_dataset(
             collector.create_dataset(
                 dataset_id=dataset_id,
                 algorithm_name=algorithm_name,
-                eval_env=NAVIGATION_ENV_ID,
+                eval_env=env_id,
                 ref_min_score=ref_min_score,
                 ref_max_score=ref_max_score,
                 num_episodes_average_score=N_REFERENCE_EPISODES,
@@ -188,8 +215,9 @@ def summarize_navigation_dataset(dataset: minari.MinariDataset) -> dict[str, flo
     }
 
 
-for _dataset_id in NAVIGATION_DATASET_IDS:
+for _dataset_id in NAVIGATION_DATASET_IDS + NAVIGATION_V2_DATASET_IDS:
     register_dataset_builder(_dataset_id, functools.partial(build_navigation_dataset, _dataset_id))
+for _dataset_id in NAVIGATION_DATASET_IDS:
     retire_dataset_id(
         _dataset_id.replace("-v1", "-v0"),
         _dataset_id,
@@ -199,6 +227,6 @@ for _dataset_id in NAVIGATION_DATASET_IDS:
 
 
 if __name__ == "__main__":
-    for _dataset_id in NAVIGATION_DATASET_IDS:
+    for _dataset_id in NAVIGATION_DATASET_IDS + NAVIGATION_V2_DATASET_IDS:
         summary = summarize_navigation_dataset(build_navigation_dataset(_dataset_id))
         print(_dataset_id, {key: round(value, 3) for key, value in summary.items()})

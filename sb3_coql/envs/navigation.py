@@ -15,9 +15,16 @@ SLIT_CENTERS_Y = (0.5, -0.5)
 SLIT_WIDTH = 0.15
 START_POSITION = (-0.7, 0.0)
 GOAL_POSITION = (0.7, 0.0)
-GOAL_RADIUS = 0.1
 # Largest change of each coordinate in one step (the action box is [-1, 1]^2): an optimal episode takes 26 steps.
 MAX_SPEED = 0.05
+# Version 0 (``sb3_coql/Navigation-v0``): the goal disc's nearest point is exactly 26 full-speed steps from the
+# start, so a policy one hair inside the action bound on any step needs a 27th (every success of the v1 datasets'
+# tables, benchmarks/results/navigation/goal_slack.md).
+GOAL_RADIUS = 0.1
+# Version 1 (``sb3_coql/Navigation-v1``) widens the disc by half a step: the optimum stays 26 steps (return -25)
+# and a policy that loses less than half a step of progress over its episode still ends at it.
+GOAL_SLACK_STEPS = 0.5
+GOAL_RADIUS_V1 = GOAL_RADIUS + GOAL_SLACK_STEPS * MAX_SPEED
 # The demonstrator slowed to speed 0.2 needs 165 steps without noise and up to about 290 with it, so the
 # time limit leaves room for even the slowest noisy demonstrations to reach the goal.
 MAX_EPISODE_STEPS = 300
@@ -100,14 +107,23 @@ class NavigationEnv(gym.Env):
     the same keys on reset and every step, as Minari's ``DataCollector`` requires.
 
     :param render_mode: ``None`` or ``"rgb_array"``
+    :param goal_radius: radius of the goal disc: ``GOAL_RADIUS`` in version 0, ``GOAL_RADIUS_V1`` in version 1
+        (the registered ids pass it)
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
 
-    def __init__(self, render_mode: str | None = None) -> None:
+    def __init__(self, render_mode: str | None = None, goal_radius: float = GOAL_RADIUS) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, got {render_mode!r}")
+        # The disc must lie in free space right of the wall, or the start-to-goal geometry (and the optimum) breaks.
+        largest = GOAL_POSITION[0] - WALL_HALF_THICKNESS
+        if not 0.0 < goal_radius < largest:
+            raise ValueError(
+                f"goal_radius must be in (0, {largest}) so that the goal disc clears the wall, got {goal_radius}"
+            )
         self.render_mode = render_mode
+        self.goal_radius = float(goal_radius)
         self.observation_space = spaces.Box(-ARENA_HALF_SIZE, ARENA_HALF_SIZE, shape=(2,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._position = np.array(START_POSITION, dtype=np.float64)
@@ -152,7 +168,7 @@ class NavigationEnv(gym.Env):
             self._position = np.clip(self._position, -ARENA_HALF_SIZE, ARENA_HALF_SIZE)
         else:
             self._position = target
-        success = not collision and bool(np.linalg.norm(self._position - GOAL_POSITION) <= GOAL_RADIUS)
+        success = not collision and bool(np.linalg.norm(self._position - GOAL_POSITION) <= self.goal_radius)
 
         if collision:
             reward = COLLISION_REWARD
@@ -183,28 +199,45 @@ class NavigationEnv(gym.Env):
         def disc(center: tuple[float, float] | np.ndarray, radius: float) -> np.ndarray:
             return (xs - center[0]) ** 2 + (ys - center[1]) ** 2 <= radius**2
 
-        image[disc(GOAL_POSITION, GOAL_RADIUS)] = _GOAL_COLOR
+        image[disc(GOAL_POSITION, self.goal_radius)] = _GOAL_COLOR
         image[disc(START_POSITION, AGENT_RENDER_RADIUS)] = _START_COLOR
         image[disc(self._position, AGENT_RENDER_RADIUS)] = _AGENT_COLOR
         return image
 
 
-def minimum_steps_to_goal() -> int:
+def minimum_steps_to_goal(goal_radius: float = GOAL_RADIUS) -> int:
     """
     A lower bound on the length of any episode that reaches the goal from the start, walls ignored.
 
-    Every point of the goal disc has ``x >= GOAL_POSITION[0] - GOAL_RADIUS``, and one step changes ``x`` by at most
+    Every point of the goal disc has ``x >= GOAL_POSITION[0] - goal_radius``, and one step changes ``x`` by at most
     ``MAX_SPEED`` (the action box bounds each component by 1), so no action sequence gets there in fewer steps.
     The demonstrator reaches the goal in exactly this many steps through either slit, so its episodes are optimal.
+
+    :param goal_radius: the env's goal radius (26 steps for both versions' radii)
     """
-    distance = (GOAL_POSITION[0] - GOAL_RADIUS) - START_POSITION[0]
+    distance = (GOAL_POSITION[0] - goal_radius) - START_POSITION[0]
     # Rounded before the ceiling: 1.3 / 0.05 is 26.000000000000004 in floating point.
     return int(np.ceil(round(distance / MAX_SPEED, 9)))
 
 
-def optimal_return() -> float:
-    """Return of a shortest episode: ``STEP_REWARD`` on every step but the last, which reaches the goal."""
-    return (minimum_steps_to_goal() - 1) * STEP_REWARD + GOAL_REWARD
+def goal_slack_steps(goal_radius: float = GOAL_RADIUS) -> float:
+    """
+    How many steps of x-progress a policy may lose over an episode and still reach the goal in the optimum's
+    number of steps: the fewest steps' worth of distance minus the distance itself (0 for version 0, 0.5 for 1).
+
+    :param goal_radius: the env's goal radius
+    """
+    distance = (GOAL_POSITION[0] - goal_radius) - START_POSITION[0]
+    return round(minimum_steps_to_goal(goal_radius) - distance / MAX_SPEED, 9)
+
+
+def optimal_return(goal_radius: float = GOAL_RADIUS) -> float:
+    """
+    Return of a shortest episode: ``STEP_REWARD`` on every step but the last, which reaches the goal.
+
+    :param goal_radius: the env's goal radius (-25 for both versions' radii)
+    """
+    return (minimum_steps_to_goal(goal_radius) - 1) * STEP_REWARD + GOAL_REWARD
 
 
 class NavigationDemonstrator:

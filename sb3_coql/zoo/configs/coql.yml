@@ -3,7 +3,7 @@
 # Eq. 11 plays IQL's beta; Kostrikov et al. 2022, its experimental details) and Diffusion-QL's policy settings (T 5, VP
 # schedule, lr 3e-4). Unlisted keys are the class defaults. n_timesteps counts gradient steps.
 
-sb3_coql/Navigation-v0:
+sb3_coql/Navigation-v0: &navigation
   n_timesteps: 10000
   policy: MlpPolicy
   dataset: navigation/noisy-v1
@@ -22,6 +22,11 @@ sb3_coql/Navigation-v0:
   # benchmarks/results/finetune_runs/diagnostics/v1_online_actor_rate/): the actor restarted at 1e-3 went from 0.9
   # success to 0.0 within 1000 updates, restarted at 1e-4 too; frozen, it ended at 1.0 (return -113.6 -> -88.9).
   online_actor_learning_rate: 0.0
+
+# Version 1 of the env (a goal disc with half a step of slack; the navigation/*-v2 datasets): the same settings.
+sb3_coql/Navigation-v1:
+  <<: *navigation
+  dataset: navigation/noisy-v2
 
 sb3_coql/Bandit-v0:
   # The settings of the paper's bandit figure as `python -m sb3_coql.experiments.bandit_critic` runs them.

@@ -6,7 +6,7 @@
 # `top_k` and `eval_freq` (which evaluation it reports, every 50 epochs) are the evaluation protocol, not
 # hyperparameters: benchmarks/d4rl_table.py records the final and the best evaluation.
 
-sb3_coql/Navigation-v0:
+sb3_coql/Navigation-v0: &navigation
   n_timesteps: 10000
   policy: MlpPolicy
   dataset: navigation/noisy-v1
@@ -15,6 +15,11 @@ sb3_coql/Navigation-v0:
   learning_rate: 0.001
   critic_learning_rate: 0.001
   normalize_observations: true
+
+# Version 1 of the env (a goal disc with half a step of slack; the navigation/*-v2 datasets): the same settings.
+sb3_coql/Navigation-v1:
+  <<: *navigation
+  dataset: navigation/noisy-v2
 
 sb3_coql/Bandit-v0:
   # Same budget and learning rate as CoQL's bandit entry; T stays 5 (the update differentiates through the chain).
@@ -82,6 +87,9 @@ per_dataset:
     # extrapolation) and eta 0.05 reaches 0.98 / -27.7 (0.2: 0.98 / -29.7). nav-noisy, nav-slow and nav-slow-noisy
     # keep the class default 1, the best of 1, 0.2 and 0.05 there (1.00 / -30.0, 1.00 / -54.1, 0.48 / -106.8).
     navigation/opt-v1: {eta: 0.05}
+  # The eta sweep's values, kept for the same datasets recorded in version 1 of the env.
+  sb3_coql/Navigation-v1:
+    navigation/opt-v2: {eta: 0.05}
   Hopper-v5:
     # hopper-medium-v2 gn 9, hopper-medium-replay-v2 gn 4 (main.py:19, 22).
     mujoco/hopper/medium-v0: &hopper_medium {max_grad_norm: 9.0}

@@ -6,13 +6,18 @@
 # EDP's trainer runs 2000 epochs of 1000 steps on every dataset (trainer.py:81-82); pen and kitchen keep
 # Diffusion-QL's 1M steps, so that the two diffusion baselines compare at equal budgets everywhere.
 
-sb3_coql/Navigation-v0:
+sb3_coql/Navigation-v0: &navigation
   n_timesteps: 10000
   policy: MlpPolicy
   dataset: navigation/noisy-v1
   # Same budget, learning rate and observation normalisation as CoQL's entry.
   learning_rate: 0.001
   normalize_observations: true
+
+# Version 1 of the env (a goal disc with half a step of slack; the navigation/*-v2 datasets): the same settings.
+sb3_coql/Navigation-v1:
+  <<: *navigation
+  dataset: navigation/noisy-v2
 
 sb3_coql/Bandit-v0:
   # Same budget and learning rate as CoQL's bandit entry.
@@ -88,6 +93,12 @@ per_dataset:
     navigation/noisy-v1: {eta: 0.2}
     navigation/slow-v1: {eta: 0.2}
     navigation/slow-noisy-v1: {eta: 0.2}
+  # The eta sweep's values, kept for the same datasets recorded in version 1 of the env.
+  sb3_coql/Navigation-v1:
+    navigation/opt-v2: {eta: 0.05}
+    navigation/noisy-v2: {eta: 0.2}
+    navigation/slow-v2: {eta: 0.2}
+    navigation/slow-noisy-v2: {eta: 0.2}
   Hopper-v5:
     mujoco/hopper/medium-v0: &hopper_medium {max_grad_norm: 9.0}
     sb3coql/hopper/medium-v0: *hopper_medium

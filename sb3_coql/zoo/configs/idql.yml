@@ -10,7 +10,7 @@
 # settings, without the locomotion return normalisation. Not copied: its script trains on a random 95% of the
 # transitions and keeps 5% only to log validation losses (train_diffusion_offline.py:65 and :72-76); we train on all.
 
-sb3_coql/Navigation-v0:
+sb3_coql/Navigation-v0: &navigation
   n_timesteps: 10000
   # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
   actor_lr_decay_steps: 10000
@@ -22,6 +22,11 @@ sb3_coql/Navigation-v0:
   normalize_observations: true
   policy_kwargs:
     actor_weight_decay: 0.0
+
+# Version 1 of the env (a goal disc with half a step of slack; the navigation/*-v2 datasets): the same settings.
+sb3_coql/Navigation-v1:
+  <<: *navigation
+  dataset: navigation/noisy-v2
 
 sb3_coql/Bandit-v0:
   # Same budget, learning rate, T and optimizer (Adam) as CoQL's bandit entry.

@@ -3,7 +3,7 @@
 # temperature beta and actor dropout; lr 3e-4, batch 256, 1M gradient steps, the cosine decay of the actor's learning
 # rate and raw observations (the class defaults) everywhere.
 
-sb3_coql/Navigation-v0:
+sb3_coql/Navigation-v0: &navigation
   n_timesteps: 10000
   # the actor's cosine learning-rate decay spans the whole budget (as in IQL / IDQL)
   actor_lr_decay_steps: 10000
@@ -12,6 +12,11 @@ sb3_coql/Navigation-v0:
   # Same budget, learning rate and observation normalisation as CoQL's entry.
   learning_rate: 0.001
   normalize_observations: true
+
+# Version 1 of the env (a goal disc with half a step of slack; the navigation/*-v2 datasets): the same settings.
+sb3_coql/Navigation-v1:
+  <<: *navigation
+  dataset: navigation/noisy-v2
 
 sb3_coql/Bandit-v0:
   # Same budget and learning rate as CoQL's bandit entry.
