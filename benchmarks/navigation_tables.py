@@ -78,6 +78,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_coql.datasets.navigation import navigation_env_id
 from sb3_coql.envs.navigation import optimal_return
 from sb3_coql.files import atomic_write_text
 
@@ -88,7 +89,7 @@ from curves import CurveCallback
 from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 # The env of the tables' datasets (navigation/*-v1); a run trains, is evaluated and takes its zoo entry in the env
-# its dataset was recorded in (env_id_for: version 1 of the env for navigation/*-v2).
+# its dataset was recorded in (navigation_env_id: version 1 of the env for navigation/*-v2).
 ENV_ID = "sb3_coql/Navigation-v0"
 DATASETS = ("navigation/opt-v1", "navigation/noisy-v1", "navigation/slow-v1", "navigation/slow-noisy-v1")
 SWEEP_DATASET = "navigation/noisy-v1"
@@ -226,13 +227,6 @@ def algorithm_class(algo: str) -> type:
     return ALGORITHMS[algo]
 
 
-def env_id_for(dataset: str) -> str:
-    """The env ``dataset`` was recorded in: where its runs train and are evaluated, and whose zoo entry they take."""
-    from sb3_coql.datasets.navigation import navigation_env_id
-
-    return navigation_env_id(dataset)
-
-
 def class_default(algo: str, name: str) -> Any:
     """The default of the algorithm's constructor argument ``name`` (DiffusionQL's eta 1, EDP's 2: their authors'
     locomotion values)."""
@@ -244,7 +238,7 @@ def zoo_value(algo: str, name: str, dataset: str) -> Any:
     (with its ``per_dataset`` values), else the class default."""
     from sb3_coql.common.hyperparameters import load_hyperparameters
 
-    _, hyperparameters = load_hyperparameters(algo, env_id_for(dataset), dataset=dataset)
+    _, hyperparameters = load_hyperparameters(algo, navigation_env_id(dataset), dataset=dataset)
     return hyperparameters.get(name, class_default(algo, name))
 
 
@@ -362,7 +356,7 @@ def run_arguments(spec: dict[str, Any]) -> dict[str, Any]:
     from sb3_coql.common.hyperparameters import load_hyperparameters, without_online_settings
 
     # Offline runs: the zoo entry's fine-tuning settings change nothing, so they neither enter nor invalidate a run.
-    _, hyperparameters = load_hyperparameters(spec["algo"], env_id_for(spec["dataset"]), dataset=spec["dataset"])
+    _, hyperparameters = load_hyperparameters(spec["algo"], navigation_env_id(spec["dataset"]), dataset=spec["dataset"])
     hyperparameters = without_online_settings(hyperparameters)
     parameters = inspect.signature(ALGORITHMS[spec["algo"]]).parameters
     if "actor_lr_decay" in parameters and {**hyperparameters, **spec["arguments"]}.get(
@@ -399,7 +393,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     spec, seed, steps = job["spec"], job["spec"]["seed"], job["spec"]["steps"]
     algorithm = ALGORITHMS[spec["algo"]]
     arguments = run_arguments(spec)
-    env_id = env_id_for(spec["dataset"])
+    env_id = navigation_env_id(spec["dataset"])
     env = gym.make(env_id)
     data = load_offline_data(spec["dataset"], env.observation_space, env.action_space)
     # Filtered BC trains on the best episodes; the demonstrations row stays the whole dataset.
@@ -813,7 +807,7 @@ def demonstrations(runs: Sequence[dict], datasets: Sequence[str]) -> dict[str, d
             import sb3_coql  # noqa: F401
             from sb3_coql.datasets import load_offline_data
 
-            env = gym.make(env_id_for(dataset))
+            env = gym.make(navigation_env_id(dataset))
             rows[dataset] = demonstration_summary(load_offline_data(dataset, env.observation_space, env.action_space))
         except Exception as error:  # a report of the runs present must not fail on a dataset not stored here
             print(f"no demonstrations row for {dataset}: {error}", flush=True)
@@ -968,10 +962,10 @@ def decay_text(runs: Sequence[dict], variants: Sequence[Variant]) -> str:
 
 
 def evaluation_envs_text(datasets: Sequence[str]) -> str:
-    """The env(s) a table's runs are evaluated in, for its header: each dataset's own (``env_id_for``)."""
+    """The env(s) a table's runs are evaluated in, for its header: each dataset's own (``navigation_env_id``)."""
     by_env: dict[str, list[str]] = {}
     for dataset in datasets:
-        by_env.setdefault(env_id_for(dataset), []).append(dataset)
+        by_env.setdefault(navigation_env_id(dataset), []).append(dataset)
     if len(by_env) == 1:
         return f"`{next(iter(by_env))}`"
     return ", ".join(f"`{env_id}` ({', '.join(names)})" for env_id, names in by_env.items())

@@ -240,29 +240,24 @@ def test_no_episode_reaches_the_goal_faster_than_the_demonstrator():
     # The demonstrator meets the bound through either slit: nav-opt's episodes are optimal.
     env = gym.make(NAVIGATION_ENV_ID)
     for slit in range(len(SLIT_CENTERS_Y)):
-        demonstrator = NavigationDemonstrator()
-        demonstrator.reset(slit=slit)
-        obs, _ = env.reset(seed=0)
-        rewards, done = [], False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(demonstrator(obs))
-            rewards.append(reward)
-            done = terminated or truncated
-        assert info["is_success"] and len(rewards) == bound and sum(rewards) == optimal_return()
+        rewards = _demonstration_rewards(env, slit)
+        assert len(rewards) == bound and sum(rewards) == optimal_return()
 
 
-def _demonstration_length(env: gym.Env, slit: int, x_speed: float = 1.0) -> int:
-    """Steps the noiseless demonstrator takes to the goal through ``slit``, its x action scaled by ``x_speed``."""
+def _demonstration_rewards(env: gym.Env, slit: int, x_speed: float = 1.0) -> list[float]:
+    """The rewards of the noiseless demonstrator's episode through ``slit`` (which must reach the goal), its x
+    action scaled by ``x_speed``."""
     demonstrator = NavigationDemonstrator()
     demonstrator.reset(slit=slit)
     obs, _ = env.reset(seed=0)
-    length, done = 0, False
+    rewards, done = [], False
     while not done:
         action = demonstrator(obs) * np.array([x_speed, 1.0], dtype=np.float32)
-        obs, _, terminated, truncated, info = env.step(action)
-        length, done = length + 1, terminated or truncated
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards.append(float(reward))
+        done = terminated or truncated
     assert info["is_success"]
-    return length
+    return rewards
 
 
 @pytest.mark.parametrize("env_id, slack", [(NAVIGATION_ENV_ID, 0.0), (NAVIGATION_V1_ENV_ID, GOAL_SLACK_STEPS)])
@@ -272,9 +267,9 @@ def test_env_versions_share_the_optimum_and_differ_only_in_its_slack(env_id, sla
     assert minimum_steps_to_goal(radius) == 26 and optimal_return(radius) == optimal_return() == -25.0
     assert goal_slack_steps(radius) == pytest.approx(slack)
     for slit in range(len(SLIT_CENTERS_Y)):
-        assert _demonstration_length(env, slit) == 26
+        assert len(_demonstration_rewards(env, slit)) == 26
         # x at 0.99 of the bound loses a quarter of a step over the episode: a 27th step without slack, none with.
-        assert _demonstration_length(env, slit, x_speed=0.99) == (26 if slack >= 0.25 else 27)
+        assert len(_demonstration_rewards(env, slit, x_speed=0.99)) == (26 if slack >= 0.25 else 27)
 
 
 def test_goal_radius_must_leave_the_disc_clear_of_the_wall():

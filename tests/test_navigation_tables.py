@@ -339,8 +339,8 @@ def test_coql_weights_table_compares_forward_weights_with_the_papers_coql_and_id
 
 
 def test_a_v2_dataset_runs_in_its_own_env_version_with_the_v1_datasets_settings():
-    assert tables.env_id_for("navigation/opt-v1") == tables.ENV_ID == "sb3_coql/Navigation-v0"
-    assert tables.env_id_for("navigation/opt-v2") == "sb3_coql/Navigation-v1"
+    assert tables.navigation_env_id("navigation/opt-v1") == tables.ENV_ID == "sb3_coql/Navigation-v0"
+    assert tables.navigation_env_id("navigation/opt-v2") == "sb3_coql/Navigation-v1"
     for variant in tables.table_variants("single"):
         for name in ("opt", "noisy", "slow", "slow-noisy"):
             v1, v2 = (tables.run_spec(variant, f"navigation/{name}-{version}", 0, BUDGET) for version in ("v1", "v2"))

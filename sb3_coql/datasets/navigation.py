@@ -7,7 +7,7 @@ slack) and ``navigation/<name>-v2`` in ``sb3_coql/Navigation-v1`` (half a step o
 import functools
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gymnasium as gym
 import minari
@@ -42,6 +42,8 @@ class _DatasetSpec:
     noisy: bool
     slow: bool
     description: str
+    # The env the episodes are recorded in, and that policies trained on them are evaluated in.
+    env_id: str = NAVIGATION_ENV_ID
 
 
 _SPECS: dict[str, _DatasetSpec] = {
@@ -74,11 +76,11 @@ _SPECS: dict[str, _DatasetSpec] = {
 NAVIGATION_DATASET_IDS: tuple[str, ...] = tuple(_SPECS)
 # The same four datasets recorded in version 1 of the env, whose goal disc leaves a policy half a step of slack.
 NAVIGATION_V2_DATASET_IDS: tuple[str, ...] = tuple(dataset_id.replace("-v1", "-v2") for dataset_id in _SPECS)
-# The env each dataset version was recorded in, and is evaluated in.
-_ENV_IDS = {"v1": NAVIGATION_ENV_ID, "v2": NAVIGATION_V1_ENV_ID}
 _SPECS.update(
     {
-        v2_id: _DatasetSpec(spec.noisy, spec.slow, f"{spec.description} Recorded in {NAVIGATION_V1_ENV_ID}.")
+        v2_id: replace(
+            spec, description=f"{spec.description} Recorded in {NAVIGATION_V1_ENV_ID}.", env_id=NAVIGATION_V1_ENV_ID
+        )
         for v2_id, spec in zip(NAVIGATION_V2_DATASET_IDS, list(_SPECS.values()), strict=True)
     }
 )
@@ -94,7 +96,7 @@ def navigation_env_id(dataset_id: str) -> str:
     if dataset_id not in _SPECS:
         known = NAVIGATION_DATASET_IDS + NAVIGATION_V2_DATASET_IDS
         raise ValueError(f"Unknown navigation dataset {dataset_id!r}; choose one of {known}")
-    return _ENV_IDS[dataset_id.rsplit("-", 1)[1]]
+    return _SPECS[dataset_id].env_id
 
 
 def _rollout_return(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], seed: int) -> float:

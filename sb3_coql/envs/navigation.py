@@ -205,6 +205,11 @@ class NavigationEnv(gym.Env):
         return image
 
 
+def _full_speed_steps_to_goal_edge(goal_radius: float) -> float:
+    """The x distance from the start to the goal disc's nearest point, in full-speed steps (26.0 for v0's radius)."""
+    return ((GOAL_POSITION[0] - goal_radius) - START_POSITION[0]) / MAX_SPEED
+
+
 def minimum_steps_to_goal(goal_radius: float = GOAL_RADIUS) -> int:
     """
     A lower bound on the length of any episode that reaches the goal from the start, walls ignored.
@@ -215,9 +220,8 @@ def minimum_steps_to_goal(goal_radius: float = GOAL_RADIUS) -> int:
 
     :param goal_radius: the env's goal radius (26 steps for both versions' radii)
     """
-    distance = (GOAL_POSITION[0] - goal_radius) - START_POSITION[0]
     # Rounded before the ceiling: 1.3 / 0.05 is 26.000000000000004 in floating point.
-    return int(np.ceil(round(distance / MAX_SPEED, 9)))
+    return int(np.ceil(round(_full_speed_steps_to_goal_edge(goal_radius), 9)))
 
 
 def goal_slack_steps(goal_radius: float = GOAL_RADIUS) -> float:
@@ -227,8 +231,7 @@ def goal_slack_steps(goal_radius: float = GOAL_RADIUS) -> float:
 
     :param goal_radius: the env's goal radius
     """
-    distance = (GOAL_POSITION[0] - goal_radius) - START_POSITION[0]
-    return round(minimum_steps_to_goal(goal_radius) - distance / MAX_SPEED, 9)
+    return round(minimum_steps_to_goal(goal_radius) - _full_speed_steps_to_goal_edge(goal_radius), 9)
 
 
 def optimal_return(goal_radius: float = GOAL_RADIUS) -> float:
