@@ -91,8 +91,10 @@ def diagnose(
     n_action_samples: int | None,
     selection: str | None,
     coherence_keep_fraction: float = 1.0,
+    env_id: str = ENV_ID,
 ) -> dict:
-    """Play ``n_episodes`` and return success, return, and per-replan mode statistics before the wall."""
+    """Play ``n_episodes`` in ``env_id`` and return success, return, and per-replan mode statistics before the
+    wall."""
     import gymnasium as gym
 
     from sb3_coql.envs.navigation import SLIT_CENTERS_Y, SLIT_WIDTH
@@ -105,8 +107,9 @@ def diagnose(
     selection = selection if hasattr(policy, "selection") else None  # only IDQL has several
     if selection is not None:
         policy.selection = selection
-    recorder = SelectionRecorder(policy) if policy.n_action_samples > 1 else None
-    env = gym.make(ENV_ID)
+    # Without a critic (DiffusionBC) the policy samples once and selects nothing.
+    recorder = SelectionRecorder(policy) if policy.n_action_samples > 1 and policy.use_critic else None
+    env = gym.make(env_id)
     successes, returns, switches_per_episode = [], [], []
     replans = other_mode_choices = 0
     q_gaps: list[float] = []  # Q(chosen) - Q(best candidate of the executing mode), when the chosen mode differs
@@ -150,6 +153,7 @@ def diagnose(
         successes.append(bool(info["is_success"]))
         returns.append(total)
         switches_per_episode.append(int(np.sum(np.diff(modes) != 0)))
+    switches, succeeded = np.array(switches_per_episode), np.array(successes)
     if recorder is not None:
         policy.select_action = recorder.original
     policy.n_action_samples = saved_n_action_samples
@@ -160,6 +164,9 @@ def diagnose(
         "success_rate": float(np.mean(successes)),
         "mean_return": float(np.mean(returns)),
         "mode_switches_per_episode": float(np.mean(switches_per_episode)),
+        "failures": int((~succeeded).sum()),
+        "failures_with_a_mode_switch": int(((switches > 0) & ~succeeded).sum()),
+        "successes_with_a_mode_switch": int(((switches > 0) & succeeded).sum()),
         "share_hitting_wall_between_slits": between_slits / n_episodes,
         "mean_abs_y_chosen": float(np.mean(chosen_abs_y)) if chosen_abs_y else None,
         "mean_abs_y_candidates": float(np.mean(candidate_abs_y)) if candidate_abs_y else None,

@@ -413,6 +413,9 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         model.learn(steps, callback=callback)
         learn_seconds = time.perf_counter() - start
     curve = callback.curve()
+    if job.get("model_path"):
+        # A diagnosis keeps the model it studies (benchmarks/navigation_opt_failures.py); the tables keep none.
+        model.save(job["model_path"])
 
     final, start = {}, time.perf_counter()
     for name, deterministic in (("stochastic", False), ("argmax", True)):

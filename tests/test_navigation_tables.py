@@ -350,3 +350,51 @@ def test_a_v2_dataset_runs_in_its_own_env_version_with_the_v1_datasets_settings(
     assert tables.evaluation_envs_text(["navigation/opt-v1", "navigation/opt-v2"]) == (
         "`sb3_coql/Navigation-v0` (navigation/opt-v1), `sb3_coql/Navigation-v1` (navigation/opt-v2)"
     )
+
+
+def test_a_diagnosis_that_keeps_its_model_trains_the_tables_run_exactly(tmp_path):
+    # benchmarks/navigation_opt_failures.py studies the tables' models by training them again: keeping the model
+    # must not change the run (same curve, same final episodes).
+    from sb3_coql import DiffusionBC
+
+    variant = tables.Variant("BC", "diffusion_bc", chunk_size=4, n_action_steps=2)
+    spec = tables.run_spec(variant, "navigation/opt-v2", 0, BUDGET)
+    job = {"spec": spec, "label": "BC", "key": variant.key, "budget": BUDGET.name, "device": "cpu"}
+    plain = tables.train_and_evaluate({**job, "path": str(tmp_path / "plain.json")})
+    model_path = tmp_path / "model.zip"
+    kept = tables.train_and_evaluate({**job, "path": str(tmp_path / "kept.json"), "model_path": str(model_path)})
+    assert kept["final"] == plain["final"] and kept["curve"]["mean_return"] == plain["curve"]["mean_return"]
+    model = DiffusionBC.load(model_path, device="cpu")
+    assert (model.chunk_size, model.n_action_steps) == (4, 2)
+
+
+def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_seeds():
+    import gymnasium as gym
+
+    from sb3_coql import IDQL, DiffusionBC
+
+    failures = load_benchmark("navigation_opt_failures")
+    env = gym.make("sb3_coql/Navigation-v1")
+    chunked_critic = IDQL("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
+    single_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2")
+    chunked_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
+    assert [rule[0] for rule in failures.execution_rules(chunked_critic.policy)] == [
+        "table's rule", "whole chunks (k = 4)", "coherent 0.25",
+    ]
+    assert [rule[1] for rule in failures.execution_rules(chunked_bc.policy)] == [2, 4]
+    assert failures.execution_rules(single_bc.policy) == [("table's rule", 1, 1.0)]
+
+    def row(seed, n_failures, with_switch):
+        return {
+            "model": "BC, chunked", "rule": "table's rule", "seed": seed, "n_episodes": 100, "reproduced": True,
+            "failures": n_failures, "failures_with_a_mode_switch": with_switch, "successes_with_a_mode_switch": 1,
+            "share_hitting_wall_between_slits": n_failures / 100, "mode_switches_per_episode": 0.1,
+            "mean_return": -25.0 - 0.88 * n_failures,
+        }
+
+    lines = failures.report([row(0, 0, 0), row(1, 2, 2), row(2, 0, 0)], 100)
+    line = next(line for line in lines if line.startswith("| BC, chunked"))
+    cells = [cell.strip() for cell in line.strip("|").split("|")]
+    assert cells[2:4] == ["3", "3 of 3"]
+    assert cells[4].startswith("0.007 [") and cells[4].endswith("(2 of 300)")
+    assert cells[5:9] == ["0, 2, 0", "2", "2 of 2", "2 of 2 / 3 of 298"]

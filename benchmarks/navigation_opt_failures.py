@@ -1,0 +1,180 @@
+"""Where nav-opt's last failures come from in version 1 of the env (issue 13, done-when point 4).
+
+On ``navigation/opt-v2`` every successful final episode of the tables' runs ends at the optimum, -25, and every
+failure on the wall between the slits (-113/-114): the return gap to the optimum is the 1-5 % of episodes that
+fail. A 5-seed interval reaches -25 only where at least 3 of the 5 seeds fail none of their 50 episodes, so the
+question is what makes a policy that learned the data's two modes still fly between them now and then.
+
+This script trains the tables' own runs again (the same spec, seed and curve callback: the same model, checked
+against the table's run file, episode for episode), keeps the models (outside the repository) and plays each one
+for ``--n-episodes`` episodes per execution rule, recording at every replan before the wall which slit the
+chosen actions head for (``navigation_mode_switching.diagnose``):
+
+- the table's rule (the stochastic selection, the table's k);
+- chunks executed whole (k = H) instead of k = 2: fewer replans where the slit is still open;
+- the coherent selection (``coherence_keep_fraction`` 0.25: the quarter of the candidates closest to the previous
+  chunk's unexecuted actions), for chunked models that select among candidates.
+
+    python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
+    python benchmarks/navigation_opt_failures.py --report-only
+
+Writes ``benchmarks/results/navigation/opt_failures.{json,md}`` (the retrained runs in ``.../opt_failures/runs``).
+"""
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from navigation_mode_switching import diagnose
+from navigation_tables import (
+    NAVIGATION_RESULTS,
+    QUICK,
+    interval_estimate,
+    run_name,
+    run_spec,
+    table_variants,
+    train_and_evaluate,
+)
+from results_io import run_metadata, write_report
+from sb3_coql.datasets.navigation import navigation_env_id
+
+DATASET = "navigation/opt-v2"
+SEEDS = (0, 1, 2, 3, 4)
+# (table, row): the tables' best rows on nav-opt-v2, with and without chunks, with and without a critic.
+MODELS = (("chunked", "BC"), ("single", "DiffusionBC"), ("chunked", "IDQL"), ("single", "IDQL"))
+COHERENT_KEEP_FRACTION = 0.25
+OUTPUT = NAVIGATION_RESULTS / "opt_failures"
+MISSING = "\u2013"
+
+
+def table_variant(table: str, label: str):
+    """The table's row ``label``, as the table trains it."""
+    return next(variant for variant in table_variants(table) if variant.label == label)
+
+
+def execution_rules(policy) -> list[tuple[str, int, float]]:
+    """(name, k, coherence_keep_fraction) of the rules a model is played with; the first is the table's."""
+    rules = [("table's rule", policy.n_action_steps, 1.0)]
+    if policy.n_action_steps < policy.chunk_size:
+        rules.append((f"whole chunks (k = {policy.chunk_size})", policy.chunk_size, 1.0))
+        if policy.n_action_samples > 1 and policy.use_critic:
+            rules.append((f"coherent {COHERENT_KEEP_FRACTION:g}", policy.n_action_steps, COHERENT_KEEP_FRACTION))
+    return rules
+
+
+def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[Any, dict[str, Any]]:
+    """The table's run of (``label``, seed) trained again and kept, with its record and whether its 50 final
+    episodes are the table's own."""
+    from sb3_coql import ALGORITHMS
+
+    variant = table_variant(table, label)
+    name = run_name(variant, DATASET, seed, QUICK.name)
+    path, model_path = OUTPUT / "runs" / table / name, model_dir / table / name.replace(".json", ".zip")
+    if not (path.exists() and model_path.exists()):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        model_path.parent.mkdir(parents=True, exist_ok=True)
+        job = {
+            "spec": run_spec(variant, DATASET, seed, QUICK), "label": label, "key": variant.key,
+            "budget": QUICK.name, "path": str(path), "device": "cpu", "model_path": str(model_path),
+        }
+        train_and_evaluate(job)
+    record = json.loads(path.read_text())
+    table_run = json.loads((NAVIGATION_RESULTS / table / "runs" / name).read_text())
+    reproduced = record["final"] == table_run["final"] and record["curve"]["mean_return"] == (
+        table_run["curve"]["mean_return"]
+    )
+    return ALGORITHMS[variant.algo].load(model_path, device="cpu"), {"record": record, "reproduced": reproduced}
+
+
+def play(model, rule: tuple[str, int, float], n_episodes: int, seed: int) -> dict[str, Any]:
+    """``diagnose`` under one execution rule (the model's own k restored after)."""
+    _, n_action_steps, coherence = rule
+    policy, saved = model.policy, model.policy.n_action_steps
+    policy.n_action_steps = n_action_steps
+    try:
+        return diagnose(
+            model, False, n_episodes, seed, None, None, coherence_keep_fraction=coherence,
+            env_id=navigation_env_id(DATASET),
+        )
+    finally:
+        policy.n_action_steps = saved
+
+
+def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
+    """One line per (model, rule): failures pooled over seeds, per seed, and what the failed episodes did."""
+    lines = [
+        f"`{DATASET}` (`{navigation_env_id(DATASET)}`), the tables' quick runs trained again (10,000 gradient steps, "
+        f"the zoo settings, the stochastic selection), {n_episodes} episodes per seed and rule (env seeds "
+        "1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
+        "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
+        "before. Failure rate: pooled over the seeds' episodes; interval over seeds (rliable).",
+        "",
+        "| model | rule | seeds | same model as the table's run | failure rate | failures per seed | seeds without a "
+        "failure | failures ending between the slits | failed / successful episodes with a switch | switches per "
+        "episode | return |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    keys = list(dict.fromkeys((row["model"], row["rule"]) for row in rows))
+    for model, rule in keys:
+        cell = [row for row in rows if (row["model"], row["rule"]) == (model, rule)]
+        failures = [row["failures"] for row in cell]
+        episodes = sum(row["n_episodes"] for row in cell)
+        rate, low, high = interval_estimate([row["failures"] / row["n_episodes"] for row in cell])
+        failed, succeeded = sum(failures), episodes - sum(failures)
+        with_switch = sum(row["failures_with_a_mode_switch"] for row in cell)
+        successes_with_switch = sum(row["successes_with_a_mode_switch"] for row in cell)
+        between = sum(round(row["share_hitting_wall_between_slits"] * row["n_episodes"]) for row in cell)
+        interval = MISSING if low is None else f"[{low:.3f}, {high:.3f}]"
+        lines.append(
+            f"| {model} | {rule} | {len(cell)} | {sum(row['reproduced'] for row in cell)} of {len(cell)} | "
+            f"{rate:.3f} {interval} ({failed} of {episodes}) | {', '.join(map(str, failures))} | "
+            f"{sum(f == 0 for f in failures)} | {between} of {failed} | "
+            f"{with_switch} of {failed} / {successes_with_switch} of {succeeded} | "
+            f"{np.mean([row['mode_switches_per_episode'] for row in cell]):.2f} | "
+            f"{np.mean([row['mean_return'] for row in cell]):.1f} |"
+        )
+    return lines
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    parser.add_argument("--only", nargs="+", default=None, help="models to run, as 'table/row' (e.g. chunked/BC)")
+    parser.add_argument("--n-episodes", type=int, default=200)
+    parser.add_argument("--model-dir", default=os.path.expanduser("~/.cache/sb3_coql/opt_failures"))
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    results = OUTPUT.with_suffix(".json")
+    rows = json.loads(results.read_text())["rows"] if results.exists() else []
+    done = {(row["model"], row["seed"], row["rule"]) for row in rows}
+    models = [(table, label) for table, label in MODELS if args.only is None or f"{table}/{label}" in args.only]
+    for table, label in [] if args.report_only else models:
+        for seed in args.seeds:
+            name = f"{label}, {table}"
+            model, trained = trained_model(table, label, seed, Path(args.model_dir))
+            for rule in execution_rules(model.policy):
+                if (name, seed, rule[0]) in done:
+                    continue
+                row = {
+                    "model": name, "table": table, "configuration": label, "dataset": DATASET, "seed": seed,
+                    "rule": rule[0], "n_action_steps": rule[1], "coherence_keep_fraction": rule[2],
+                    "n_episodes": args.n_episodes, "reproduced": trained["reproduced"],
+                    **play(model, rule, args.n_episodes, seed),
+                }
+                rows.append(row)
+                print({key: row[key] for key in ("model", "seed", "rule", "failures", "failures_with_a_mode_switch",
+                                                  "mean_return", "reproduced")}, flush=True)
+                write_report({**run_metadata("navigation_opt_failures"), "rows": rows}, OUTPUT,
+                             report(rows, args.n_episodes), echo=False)
+    write_report({**run_metadata("navigation_opt_failures"), "rows": rows}, OUTPUT, report(rows, args.n_episodes))
+
+
+if __name__ == "__main__":
+    main()
