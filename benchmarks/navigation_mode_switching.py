@@ -27,6 +27,8 @@ ENV_ID = "sb3_coql/Navigation-v0"
 MODE_X_LIMIT = -0.1
 MODE_Y_LIMIT = 0.4
 MISSING = "\u2013"
+# A first action with |y| below this heads for neither slit decisively (the data's first actions have |y| = 1).
+HESITANT_ABS_Y = 0.5
 
 
 def train(algo: str, dataset: str, chunk_size: int, n_action_steps: int, steps: int, seed: int, model_dir: Path):
@@ -119,6 +121,8 @@ def diagnose(
     chosen_abs_y: list[float] = []
     candidate_abs_y: list[float] = []
     between_slits = 0  # episodes ending on the wall between the slits (|y| below the slits' inner edges)
+    # |y| of each episode's first action: the data's is 1 (straight at a slit) on nav-opt, whichever slit.
+    first_abs_y: list[float] = []
     for episode in range(n_episodes):
         obs, _ = env.reset(seed=seed + 1000 + episode)
         state, start, done, total, modes = None, np.ones(1, bool), False, 0.0, []
@@ -126,6 +130,8 @@ def diagnose(
             replanning = policy.chunk_size == 1 or state is None or state[1][0] <= 0
             choosing_slit = replanning and obs[0] < MODE_X_LIMIT and abs(obs[1]) < MODE_Y_LIMIT
             action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)
+            if start[0]:
+                first_abs_y.append(float(abs(action.reshape(-1)[1])))
             start = np.zeros(1, bool)
             if choosing_slit:
                 # The chosen chunk: the action returned now and the queue left behind it.
@@ -154,6 +160,7 @@ def diagnose(
         returns.append(total)
         switches_per_episode.append(int(np.sum(np.diff(modes) != 0)))
     switches, succeeded = np.array(switches_per_episode), np.array(successes)
+    hesitant_start = np.array(first_abs_y) < HESITANT_ABS_Y
     if recorder is not None:
         policy.select_action = recorder.original
     policy.n_action_samples = saved_n_action_samples
@@ -167,6 +174,8 @@ def diagnose(
         "failures": int((~succeeded).sum()),
         "failures_with_a_mode_switch": int(((switches > 0) & ~succeeded).sum()),
         "successes_with_a_mode_switch": int(((switches > 0) & succeeded).sum()),
+        "failures_with_a_hesitant_start": int((hesitant_start & ~succeeded).sum()),
+        "successes_with_a_hesitant_start": int((hesitant_start & succeeded).sum()),
         "share_hitting_wall_between_slits": between_slits / n_episodes,
         "mean_abs_y_chosen": float(np.mean(chosen_abs_y)) if chosen_abs_y else None,
         "mean_abs_y_candidates": float(np.mean(candidate_abs_y)) if candidate_abs_y else None,

@@ -8,7 +8,7 @@ question is what makes a policy that learned the data's two modes still fly betw
 This script trains the tables' own runs again (the same spec, seed and curve callback: the same model, checked
 against the table's run file, episode for episode), keeps the models (outside the repository) and plays each one
 for ``--n-episodes`` episodes per execution rule, recording at every replan before the wall which slit the
-chosen actions head for (``navigation_mode_switching.diagnose``):
+chosen actions head for, and how decisively the first action does (``navigation_mode_switching.diagnose``):
 
 - the table's rule (the stochastic selection, the table's k);
 - chunks executed whole (k = H) instead of k = 2: fewer replans where the slit is still open;
@@ -18,7 +18,8 @@ chosen actions head for (``navigation_mode_switching.diagnose``):
     python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
     python benchmarks/navigation_opt_failures.py --report-only
 
-Writes ``benchmarks/results/navigation/opt_failures.{json,md}`` (the retrained runs in ``.../opt_failures/runs``).
+Writes ``benchmarks/results/navigation/opt_failures.{json,md}``; each row records whether its model reproduced the
+table's run (``reproduced``).
 """
 
 import argparse
@@ -32,7 +33,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from navigation_mode_switching import diagnose
+from navigation_mode_switching import HESITANT_ABS_Y, diagnose
 from navigation_tables import (
     NAVIGATION_RESULTS,
     QUICK,
@@ -76,10 +77,11 @@ def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[A
 
     variant = table_variant(table, label)
     name = run_name(variant, DATASET, seed, QUICK.name)
-    path, model_path = OUTPUT / "runs" / table / name, model_dir / table / name.replace(".json", ".zip")
+    # The run's record beside its model: the same as the table's committed run, so a cache, not a result.
+    path = model_dir / table / name
+    model_path = path.with_suffix(".zip")
     if not (path.exists() and model_path.exists()):
         path.parent.mkdir(parents=True, exist_ok=True)
-        model_path.parent.mkdir(parents=True, exist_ok=True)
         job = {
             "spec": run_spec(variant, DATASET, seed, QUICK), "label": label, "key": variant.key,
             "budget": QUICK.name, "path": str(path), "device": "cpu", "model_path": str(model_path),
@@ -116,10 +118,13 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
         "before. Failure rate: pooled over the seeds' episodes; interval over seeds (rliable).",
         "",
+        "**Failures, by model and execution rule**",
+        "",
         "| model | rule | seeds | same model as the table's run | failure rate | failures per seed | seeds without a "
-        "failure | failures ending between the slits | failed / successful episodes with a switch | switches per "
+        "failure | failures ending between the slits | failed / successful episodes with a switch | failed / "
+        f"successful episodes starting hesitantly (first action's abs(y) < {HESITANT_ABS_Y:g}) | switches per "
         "episode | return |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     keys = list(dict.fromkeys((row["model"], row["rule"]) for row in rows))
     for model, rule in keys:
@@ -130,6 +135,8 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         failed, succeeded = sum(failures), episodes - sum(failures)
         with_switch = sum(row["failures_with_a_mode_switch"] for row in cell)
         successes_with_switch = sum(row["successes_with_a_mode_switch"] for row in cell)
+        hesitant = sum(row["failures_with_a_hesitant_start"] for row in cell)
+        successes_hesitant = sum(row["successes_with_a_hesitant_start"] for row in cell)
         between = sum(round(row["share_hitting_wall_between_slits"] * row["n_episodes"]) for row in cell)
         interval = MISSING if low is None else f"[{low:.3f}, {high:.3f}]"
         lines.append(
@@ -137,6 +144,7 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
             f"{rate:.3f} {interval} ({failed} of {episodes}) | {', '.join(map(str, failures))} | "
             f"{sum(f == 0 for f in failures)} | {between} of {failed} | "
             f"{with_switch} of {failed} / {successes_with_switch} of {succeeded} | "
+            f"{hesitant} of {failed} / {successes_hesitant} of {succeeded} | "
             f"{np.mean([row['mode_switches_per_episode'] for row in cell]):.2f} | "
             f"{np.mean([row['mean_return'] for row in cell]):.1f} |"
         )
