@@ -16,6 +16,7 @@ chosen actions head for, and how decisively the first action does (``navigation_
   chunk's unexecuted actions), for chunked models that select among candidates.
 
     python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
+    python benchmarks/navigation_opt_failures.py --only chunked/BC single/DiffusionBC   # the committed report's
     python benchmarks/navigation_opt_failures.py --report-only
 
 Writes ``benchmarks/results/navigation/opt_failures.{json,md}``; each row records whether its model reproduced the
@@ -70,9 +71,9 @@ def execution_rules(policy) -> list[tuple[str, int, float]]:
     return rules
 
 
-def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[Any, dict[str, Any]]:
-    """The table's run of (``label``, seed) trained again and kept, with its record and whether its 50 final
-    episodes are the table's own."""
+def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[Any, bool]:
+    """The table's run of (``label``, seed) trained again and kept, and whether its curve and 50 final episodes
+    are the table's own."""
     from sb3_coql import ALGORITHMS
 
     variant = table_variant(table, label)
@@ -92,7 +93,7 @@ def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[A
     reproduced = record["final"] == table_run["final"] and record["curve"]["mean_return"] == (
         table_run["curve"]["mean_return"]
     )
-    return ALGORITHMS[variant.algo].load(model_path, device="cpu"), {"record": record, "reproduced": reproduced}
+    return ALGORITHMS[variant.algo].load(model_path, device="cpu"), reproduced
 
 
 def play(model, rule: tuple[str, int, float], n_episodes: int, seed: int) -> dict[str, Any]:
@@ -166,14 +167,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     for table, label in [] if args.report_only else models:
         for seed in args.seeds:
             name = f"{label}, {table}"
-            model, trained = trained_model(table, label, seed, Path(args.model_dir))
+            model, reproduced = trained_model(table, label, seed, Path(args.model_dir))
             for rule in execution_rules(model.policy):
                 if (name, seed, rule[0]) in done:
                     continue
                 row = {
                     "model": name, "table": table, "configuration": label, "dataset": DATASET, "seed": seed,
                     "rule": rule[0], "n_action_steps": rule[1], "coherence_keep_fraction": rule[2],
-                    "n_episodes": args.n_episodes, "reproduced": trained["reproduced"],
+                    "n_episodes": args.n_episodes, "reproduced": reproduced,
                     **play(model, rule, args.n_episodes, seed),
                 }
                 rows.append(row)
