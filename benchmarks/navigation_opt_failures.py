@@ -13,7 +13,11 @@ chosen actions head for, and how decisively the first action does (``navigation_
 - the table's rule (the stochastic selection, the table's k);
 - chunks executed whole (k = H) instead of k = 2: fewer replans where the slit is still open;
 - the coherent selection (``coherence_keep_fraction`` 0.25: the quarter of the candidates closest to the previous
-  chunk's unexecuted actions), for chunked models that select among candidates.
+  chunk's unexecuted actions), for chunked models that select among candidates;
+- the densest of N samples (``deterministic=True``), for models without a critic: the sample with the most
+  neighbours among ``n_action_samples``, never one between the two slits' modes;
+- the densest half (``density_keep_fraction`` 0.5), for models with a critic: the stochastic selection among the
+  half of the candidates where they are densest, so that the critic never scores an action between the modes.
 
     python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
     python benchmarks/navigation_opt_failures.py --only chunked/BC single/DiffusionBC   # the committed report's
@@ -29,7 +33,7 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -52,6 +56,7 @@ SEEDS = (0, 1, 2, 3, 4)
 # (table, row): the tables' best rows on nav-opt-v2, with and without chunks, with and without a critic.
 MODELS = (("chunked", "BC"), ("single", "DiffusionBC"), ("chunked", "IDQL"), ("single", "IDQL"))
 COHERENT_KEEP_FRACTION = 0.25
+DENSITY_KEEP_FRACTION = 0.5
 OUTPUT = NAVIGATION_RESULTS / "opt_failures"
 MISSING = "\u2013"
 
@@ -61,13 +66,30 @@ def table_variant(table: str, label: str):
     return next(variant for variant in table_variants(table) if variant.label == label)
 
 
-def execution_rules(policy) -> list[tuple[str, int, float]]:
-    """(name, k, coherence_keep_fraction) of the rules a model is played with; the first is the table's."""
-    rules = [("table's rule", policy.n_action_steps, 1.0)]
-    if policy.n_action_steps < policy.chunk_size:
-        rules.append((f"whole chunks (k = {policy.chunk_size})", policy.chunk_size, 1.0))
-        if policy.n_action_samples > 1 and policy.use_critic:
-            rules.append((f"coherent {COHERENT_KEEP_FRACTION:g}", policy.n_action_steps, COHERENT_KEEP_FRACTION))
+class Rule(NamedTuple):
+    """How a model is played: its name in the report and the policy settings it sets."""
+
+    name: str
+    n_action_steps: int
+    coherence_keep_fraction: float = 1.0
+    deterministic: bool = False
+    density_keep_fraction: float = 1.0
+
+
+def execution_rules(policy) -> list[Rule]:
+    """The rules a model is played with; the first is the table's."""
+    k = policy.n_action_steps
+    rules = [Rule("table's rule", k)]
+    selects = policy.n_action_samples > 1 and policy.use_critic
+    if k < policy.chunk_size:
+        rules.append(Rule(f"whole chunks (k = {policy.chunk_size})", policy.chunk_size))
+        if selects:
+            coherent = Rule(f"coherent {COHERENT_KEEP_FRACTION:g}", k, coherence_keep_fraction=COHERENT_KEEP_FRACTION)
+            rules.append(coherent)
+    if selects:
+        rules.append(Rule(f"densest {DENSITY_KEEP_FRACTION:g}", k, density_keep_fraction=DENSITY_KEEP_FRACTION))
+    if not policy.use_critic:
+        rules.append(Rule(f"densest of {policy.n_action_samples} samples", k, deterministic=True))
     return rules
 
 
@@ -90,31 +112,33 @@ def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[A
         train_and_evaluate(job)
     record = json.loads(path.read_text())
     table_run = json.loads((NAVIGATION_RESULTS / table / "runs" / name).read_text())
-    reproduced = record["final"] == table_run["final"] and record["curve"]["mean_return"] == (
-        table_run["curve"]["mean_return"]
-    )
+    # The table's rule, the stochastic selection: the arg-max column of runs recorded before DiffusionBC's
+    # densest-sample rule drew one sample.
+    reproduced = record["final"]["stochastic"] == table_run["final"]["stochastic"] and record["curve"][
+        "mean_return"
+    ] == table_run["curve"]["mean_return"]
     return ALGORITHMS[variant.algo].load(model_path, device="cpu"), reproduced
 
 
-def play(model, rule: tuple[str, int, float], n_episodes: int, seed: int) -> dict[str, Any]:
-    """``diagnose`` under one execution rule (the model's own k restored after)."""
-    _, n_action_steps, coherence = rule
-    policy, saved = model.policy, model.policy.n_action_steps
-    policy.n_action_steps = n_action_steps
+def play(model, rule: Rule, n_episodes: int, seed: int) -> dict[str, Any]:
+    """``diagnose`` under one execution rule (the model's own k and density share restored after)."""
+    policy = model.policy
+    saved = policy.n_action_steps, policy.density_keep_fraction
+    policy.n_action_steps, policy.density_keep_fraction = rule.n_action_steps, rule.density_keep_fraction
     try:
         return diagnose(
-            model, False, n_episodes, seed, None, None, coherence_keep_fraction=coherence,
-            env_id=navigation_env_id(DATASET),
+            model, rule.deterministic, n_episodes, seed, None, None,
+            coherence_keep_fraction=rule.coherence_keep_fraction, env_id=navigation_env_id(DATASET),
         )
     finally:
-        policy.n_action_steps = saved
+        policy.n_action_steps, policy.density_keep_fraction = saved
 
 
 def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
     """One line per (model, rule): failures pooled over seeds, per seed, and what the failed episodes did."""
     lines = [
         f"`{DATASET}` (`{navigation_env_id(DATASET)}`), the tables' quick runs trained again (10,000 gradient steps, "
-        f"the zoo settings, the stochastic selection), {n_episodes} episodes per seed and rule (env seeds "
+        f"the zoo settings), {n_episodes} episodes per seed and rule (env seeds "
         "1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
         "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
         "before. Failure rate: pooled over the seeds' episodes; interval over seeds (rliable).",
@@ -169,11 +193,12 @@ def main(argv: Sequence[str] | None = None) -> None:
             name = f"{label}, {table}"
             model, reproduced = trained_model(table, label, seed, Path(args.model_dir))
             for rule in execution_rules(model.policy):
-                if (name, seed, rule[0]) in done:
+                if (name, seed, rule.name) in done:
                     continue
                 row = {
                     "model": name, "table": table, "configuration": label, "dataset": DATASET, "seed": seed,
-                    "rule": rule[0], "n_action_steps": rule[1], "coherence_keep_fraction": rule[2],
+                    "rule": rule.name,
+                    **{key: value for key, value in rule._asdict().items() if key != "name"},
                     "n_episodes": args.n_episodes, "reproduced": reproduced,
                     **play(model, rule, args.n_episodes, seed),
                 }

@@ -32,7 +32,8 @@ Protocol, the same for every run (one function, :func:`train_and_evaluate`, trai
   other settings (temperature, standardisation, N) are each algorithm's defaults, recorded in every run;
   DiffusionBC samples once (nothing to select), IQL samples its Gaussian;
 - at the end, ``n_final_episodes`` episodes with the stochastic selection (the tables' first, protocol, numbers)
-  and as many with the arg-max over Q (``deterministic=True``; IQL: its Gaussian's mean; DiffusionBC: unchanged);
+  and as many with the arg-max over Q (``deterministic=True``; IQL: its Gaussian's mean; DiffusionBC: the densest
+  of ``n_action_samples`` samples, its mode as they estimate it; runs recorded before that rule drew one sample);
   the best evaluation of the curve by mean return is stored too ("online model selection": it picks the
   checkpoint with the evaluation episodes themselves, so it is optimistic);
 - a cell is the mean over seeds with a 95% stratified-bootstrap confidence interval (``rliable``); CoQL and IDQL are
@@ -190,6 +191,13 @@ QUICK = Budget("quick", 10_000, 1000, 10, 50, SEEDS)
 FULL = Budget("full", 30_000, 2000, 20, 50, SEEDS)
 
 COQL = Variant("CoQL", "coql")
+# DiffusionBC's arg-max column (``deterministic=True``), as its runs record it.
+DENSEST_RULE = "the densest of its samples"
+# What a run that recorded no selection settings played, by algorithm.
+NO_SELECTION = {
+    "diffusion_bc": "one sample, arg-max too (recorded before deterministic=True took the densest of N samples)",
+    "iql": "no candidates to choose from",
+}
 # Eq. 11's weight on the data's action noised to t - 1 instead of the policy's reverse step (beyond the paper).
 COQL_FORWARD_WEIGHTS = Variant("CoQL, forward weights", "coql", {"weighted_action": "forward"})
 COQL_NO_CONSISTENT_CRITIC = Variant("CoQL, no consistent critic", "coql", {"use_consistent_critic": False})
@@ -386,6 +394,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     import sb3_coql  # noqa: F401  (registers the env and the navigation datasets)
     from sb3_coql import ALGORITHMS
     from sb3_coql.common.evaluation import evaluate_with_success
+    from sb3_coql.common.policies import DiffusionPolicy
     from sb3_coql.datasets import load_offline_data, top_episodes
 
     th.set_num_threads(1)
@@ -433,12 +442,16 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         }
     final_seconds = time.perf_counter() - start
     policy = model.policy
-    # Only a policy with a critic selects among candidates (DiffusionBC samples once, IQL its Gaussian).
-    selection = {
-        name: getattr(policy, name)
-        for name in ("selection", "selection_temperature", "standardize_selection", "n_action_samples")
-        if getattr(policy, "use_critic", False) and hasattr(policy, name)
-    }
+    # Only a policy with a critic selects among candidates; DiffusionBC samples once, and for its arg-max takes the
+    # densest of N samples; IQL samples its Gaussian.
+    if isinstance(policy, DiffusionPolicy) and not policy.use_critic:
+        selection = {"arg-max": DENSEST_RULE, "n_action_samples": policy.n_action_samples}
+    else:
+        selection = {
+            name: getattr(policy, name)
+            for name in ("selection", "selection_temperature", "standardize_selection", "n_action_samples")
+            if getattr(policy, "use_critic", False) and hasattr(policy, name)
+        }
     record = {
         "name": Path(job["path"]).name,
         "configuration": job["label"],
@@ -731,7 +744,10 @@ PROTOCOLS = {
     "stochastic": (
         "stochastic energy-based selection (the paper's protocol)", lambda run, m: run["final"]["stochastic"][m]
     ),
-    "argmax": ("arg-max over Q (deterministic=True), for comparison", lambda run, m: run["final"]["argmax"][m]),
+    "argmax": (
+        "arg-max (deterministic=True: over Q; DiffusionBC: its densest sample), for comparison",
+        lambda run, m: run["final"]["argmax"][m],
+    ),
     "best": (
         "best evaluation during training (online model selection: optimistic), stochastic selection",
         lambda run, m: (run["best_during_training"] or {}).get(m),
@@ -913,7 +929,8 @@ def selection_lines(runs: Sequence[dict], variants: Sequence[Variant]) -> list[s
         settings = {json.dumps(run["selection"], sort_keys=True) for run in runs if run["variant"] == variant.key}
         if settings:
             described = "; ".join(
-                ", ".join(f"{key} {value}" for key, value in json.loads(text).items()) or "no candidates to choose from"
+                ", ".join(f"{key} {value}" for key, value in json.loads(text).items())
+                or NO_SELECTION.get(variant.algo, "no candidates to choose from")
                 for text in sorted(settings)
             )
             lines.append(f"- {variant.label}: {described}")
@@ -996,8 +1013,8 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
         f"{report['wall_seconds_this_invocation']:.0f} s on {report['workers']} worker(s).",
         "",
         "Selection at evaluation (as each run recorded its policy's settings; `deterministic=False` samples from the "
-        "softmax over the candidates' Q, `deterministic=True` takes the arg-max; DiffusionBC draws one sample either "
-        "way; IQL samples its Gaussian, arg-max: its mean):",
+        "softmax over the candidates' Q, `deterministic=True` takes the arg-max; DiffusionBC draws one sample, "
+        "arg-max: the densest of its N samples; IQL samples its Gaussian, arg-max: its mean):",
         "",
         *selection_lines(runs, variants),
     ]

@@ -63,8 +63,8 @@ def make_good_bad_dataset(n_transitions: int = 2000, seed: int = 0, episode_leng
     }
 
 
-def fraction_good(model, n_observations: int = 200, seed: int = 123) -> float:
+def fraction_good(model, n_observations: int = 200, seed: int = 123, deterministic: bool = True) -> float:
     """Share of predicted actions that earn the reward on fresh observations (one batched predict)."""
     observations = np.random.default_rng(seed).uniform(-1, 1, (n_observations, 2)).astype(np.float32)
-    actions, _ = model.predict(observations, deterministic=True)
+    actions, _ = model.predict(observations, deterministic=deterministic)
     return float(np.mean(np.linalg.norm(actions - good_action(observations), axis=1) < GOOD_RADIUS))

@@ -49,11 +49,12 @@ def test_learns_better_than_the_data_or_clones_it(algorithm: AlgorithmCase, good
     if not algorithm.clones_the_data:
         assert fraction_good(model) >= max(IMPROVEMENT_THRESHOLD, data_share + IMPROVEMENT_MARGIN)
         return
-    # Cloning reads no reward: its samples land near the good and the bad actions alike.
+    # Cloning reads no reward: its samples land near the good and the bad actions alike. (Its deterministic action,
+    # the densest of N samples, follows whichever mode the policy drew more tightly, which no reward decides.)
     observations = np.random.default_rng(7).uniform(-1, 1, (N_CLONING_OBSERVATIONS, 2)).astype(np.float32)
     actions, _ = model.predict(observations)
     near_good, near_bad = _near(actions, good_action(observations)), _near(actions, -good_action(observations))
-    assert fraction_good(model) <= data_share + 0.1
+    assert fraction_good(model, deterministic=False) <= data_share + 0.1
     assert abs(near_good - near_bad) < 0.15 and near_bad > 0.2, (near_good, near_bad)
 
 
@@ -267,8 +268,9 @@ def test_without_env_the_env_is_recovered_from_a_minari_dataset(algorithm: Algor
 # --- the sampling cost of diffusion policies ----------------------------------------------------------
 
 
-def _candidates_per_observation(model) -> int:
-    return model.policy.n_action_samples if model.policy.use_critic else 1
+def _candidates_per_observation(model, deterministic: bool) -> int:
+    """N, except for a policy without a critic sampling stochastically: one sample (its arg-max: the densest of N)."""
+    return model.policy.n_action_samples if model.policy.use_critic or deterministic else 1
 
 
 @pytest.mark.parametrize("algorithm", cases(diffusion=True))
@@ -277,12 +279,14 @@ def test_predict_samples_every_observation_in_one_batched_pass(
 ):
     """16 observations: the chain's denoiser calls, each on all 16 x N candidates at once (one call for Q)."""
     model = algorithm.make(good_bad_env, algorithm_dataset)
-    actor = CallCounter(model.actor)
-    model.predict(np.zeros((16, 2), np.float32), deterministic=True)
-    steps, candidates = model.policy.n_inference_steps, _candidates_per_observation(model)
+    steps = model.policy.n_inference_steps
     # A model built without n_inference_steps samples its whole chain (EDP's cap of 15 is above the suite's T = 5).
     assert steps == model.policy.n_diffusion_steps
-    assert actor.calls == steps and actor.rows == steps * 16 * candidates
+    for deterministic in (True, False):
+        actor = CallCounter(model.actor)
+        model.predict(np.zeros((16, 2), np.float32), deterministic=deterministic)
+        candidates = _candidates_per_observation(model, deterministic)
+        assert actor.calls == steps and actor.rows == steps * 16 * candidates, deterministic
     if model.policy.use_critic:
         # The fused critics see (n_critics, rows, features + actions): every twin, every candidate, one pass.
         critic = CallCounter(model.critic_target.q_networks, row_dim=1)

@@ -204,11 +204,11 @@ def two_mode_candidates(model, up_first: bool = True):
     return calls
 
 
-def executed_modes(model, n_steps: int) -> list[int]:
+def executed_modes(model, n_steps: int, deterministic: bool = True) -> list[int]:
     obs = np.array([-0.7, 0.0], np.float32)
     state, start, modes = None, np.ones(1, bool), []
     for _ in range(n_steps):
-        action, state = model.predict(obs, state=state, episode_start=start, deterministic=True)
+        action, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)
         start = np.zeros(1, bool)
         modes.append(int(np.sign(action[1])))
     return modes
@@ -246,11 +246,11 @@ def test_coherent_bc_keeps_the_executed_mode_where_sampling_switches():
     model.policy.sample_actions = sample_actions
     model.policy.seed_sampling(0)
     # One sample per replan, no critic: the mode is drawn anew at every replan.
-    assert len(set(executed_modes(model, 20))) == 2
+    assert len(set(executed_modes(model, 20, deterministic=False))) == 2
     # Among the half of the candidates closest to the unexecuted tail: the first plan's mode throughout.
     model.policy.coherence_keep_fraction = 0.5
     for _ in range(3):
-        assert len(set(executed_modes(model, 20))) == 1
+        assert len(set(executed_modes(model, 20, deterministic=False))) == 1
 
 
 def test_coherence_keep_fraction_is_saved_and_checked(tmp_path):

@@ -79,6 +79,23 @@ def test_diffusion_bc_has_no_critic(good_bad_env, good_bad_dataset):
     assert model._optimizer_names() == ["actor.optimizer"]
 
 
+def test_diffusion_bc_deterministic_action_is_a_mode_of_the_data_never_between_them(good_bad_env, good_bad_dataset):
+    """The data has two modes per observation (good and its mirror image); a sample between them is neither.
+    ``deterministic=True`` takes the densest of N samples: in one of the modes, where single samples stray."""
+    model = make_model(DiffusionBC, good_bad_env, good_bad_dataset, learning_rate=3e-3, actor_lr_decay=False)
+    model.learn(1500)
+    observations = np.random.default_rng(7).uniform(-1, 1, (N_EVAL_OBSERVATIONS, 2)).astype(np.float32)
+
+    def share_in_neither_mode(actions: np.ndarray) -> float:
+        good = good_action(observations)
+        distance = np.minimum(np.linalg.norm(actions - good, axis=1), np.linalg.norm(actions + good, axis=1))
+        return float(np.mean(distance >= GOOD_RADIUS))
+
+    sampled = share_in_neither_mode(model.predict(observations, deterministic=False)[0])
+    modes = share_in_neither_mode(model.predict(observations, deterministic=True)[0])
+    assert modes <= 0.01 and modes < sampled, f"densest of N: {modes:.3f} in neither mode, one sample: {sampled:.3f}"
+
+
 def test_expectile_weights_are_tau_above_v_and_one_minus_tau_below():
     q_value = th.tensor([[1.0, 0.2, 0.5, -3.0]])
     weights = expectile_weight(q_value - th.tensor([[0.5]]), 0.7)

@@ -361,11 +361,25 @@ def test_a_diagnosis_that_keeps_its_model_trains_the_tables_run_exactly(tmp_path
     spec = tables.run_spec(variant, "navigation/opt-v2", 0, BUDGET)
     job = {"spec": spec, "label": "BC", "key": variant.key, "budget": BUDGET.name, "device": "cpu"}
     plain = tables.train_and_evaluate({**job, "path": str(tmp_path / "plain.json")})
+    assert plain["selection"] == {"arg-max": tables.DENSEST_RULE, "n_action_samples": 50}
     model_path = tmp_path / "model.zip"
     kept = tables.train_and_evaluate({**job, "path": str(tmp_path / "kept.json"), "model_path": str(model_path)})
     assert kept["final"] == plain["final"] and kept["curve"]["mean_return"] == plain["curve"]["mean_return"]
     model = DiffusionBC.load(model_path, device="cpu")
     assert (model.chunk_size, model.n_action_steps) == (4, 2)
+
+
+def test_diffusion_bc_runs_record_their_arg_max_rule_and_older_runs_say_theirs():
+    bc = tables.Variant("BC", "diffusion_bc")
+    densest = {"arg-max": tables.DENSEST_RULE, "n_action_samples": 50}
+    lines = tables.selection_lines([{"variant": bc.key, "selection": densest}], [bc])
+    assert lines == ["- BC: arg-max the densest of its samples, n_action_samples 50"]
+    older = tables.selection_lines([{"variant": bc.key, "selection": {}}], [bc])
+    assert older == [f"- BC: {tables.NO_SELECTION['diffusion_bc']}"] and "one sample" in older[0]
+    iql = tables.Variant("IQL", "iql")
+    assert tables.selection_lines([{"variant": iql.key, "selection": {}}], [iql]) == [
+        "- IQL: no candidates to choose from"
+    ]
 
 
 def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_seeds():
@@ -378,11 +392,16 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     chunked_critic = IDQL("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
     single_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2")
     chunked_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
-    assert [rule[0] for rule in failures.execution_rules(chunked_critic.policy)] == [
-        "table's rule", "whole chunks (k = 4)", "coherent 0.25",
+    assert [rule.name for rule in failures.execution_rules(chunked_critic.policy)] == [
+        "table's rule", "whole chunks (k = 4)", "coherent 0.25", "densest 0.5",
     ]
-    assert [rule[1] for rule in failures.execution_rules(chunked_bc.policy)] == [2, 4]
-    assert failures.execution_rules(single_bc.policy) == [("table's rule", 1, 1.0)]
+    assert failures.execution_rules(chunked_critic.policy)[-1].density_keep_fraction == 0.5
+    assert [rule[1:4] for rule in failures.execution_rules(chunked_bc.policy)] == [
+        (2, 1.0, False), (4, 1.0, False), (2, 1.0, True),
+    ]
+    assert failures.execution_rules(single_bc.policy) == [
+        ("table's rule", 1, 1.0, False, 1.0), ("densest of 50 samples", 1, 1.0, True, 1.0),
+    ]
 
     def row(seed, n_failures, with_switch):
         return {

@@ -1,5 +1,6 @@
 """Energy-based selection among the N candidates: the softmax over raw Q and the scale-free softmax over Q
-standardised over the candidates (``standardize_selection``), its save/load and its default."""
+standardised over the candidates (``standardize_selection``), its save/load and its default; and the densest
+candidate, a critic-free policy's mode."""
 
 import inspect
 
@@ -7,9 +8,14 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_coql import EDP, IDQL, CoQL, DiffusionQL
+from sb3_coql import EDP, IDQL, CoQL, DiffusionBC, DiffusionQL
 from sb3_coql.common.policies import DiffusionPolicy
-from sb3_coql.common.selection import select_by_energy, selection_probabilities, standardize_scores
+from sb3_coql.common.selection import (
+    densest_candidates,
+    select_by_energy,
+    selection_probabilities,
+    standardize_scores,
+)
 from tests.algorithm_cases import OBSERVATIONS, assert_same_rollout, make_model
 
 N_CANDIDATES = 8
@@ -171,3 +177,69 @@ def test_a_loaded_model_keeps_the_option_and_predicts_the_same(algo_class, tmp_p
         loaded.predict(OBSERVATIONS, deterministic=True)[0], reference.predict(OBSERVATIONS, deterministic=True)[0]
     )
     assert not np.array_equal(loaded.predict(OBSERVATIONS)[0], reference.predict(OBSERVATIONS)[0])
+
+
+def _two_modes_and_stragglers(seed: int = 0) -> tuple[th.Tensor, th.Tensor]:
+    """20 candidates near each of (1, 1) and (-1, -1) and 3 spread between them (the mean of all of them is near
+    the origin, where neither mode is); returns the candidates and which are stragglers."""
+    generator = th.Generator().manual_seed(seed)
+    modes = th.cat([th.full((20, 2), 1.0), th.full((20, 2), -1.0)]) + 0.05 * th.randn(40, 2, generator=generator)
+    stragglers = th.tensor([[0.0, 0.1], [0.3, -0.2], [-0.4, 0.3]])
+    candidates = th.cat([modes, stragglers])[th.randperm(43, generator=generator)]
+    is_straggler = (candidates.abs() < 0.5).all(dim=1)
+    return candidates.unsqueeze(0), is_straggler
+
+
+def test_densest_candidate_lies_in_a_mode_and_no_straggler_is_kept_before_the_modes():
+    candidates, is_straggler = _two_modes_and_stragglers()
+    assert is_straggler.sum() == 3
+    densest = densest_candidates(candidates, n_keep=1)[0, 0]
+    assert (densest.abs() - 1.0).abs().max() < 0.2, f"the densest candidate {densest} is in neither mode"
+    kept = densest_candidates(candidates, n_keep=40)[0]
+    assert (kept.abs() > 0.5).all(), "a candidate between the modes ranks above one inside a mode"
+
+
+def test_densest_candidates_do_not_depend_on_the_actions_scale():
+    candidates, _ = _two_modes_and_stragglers(seed=3)
+    th.testing.assert_close(densest_candidates(10.0 * candidates, n_keep=5), 10.0 * densest_candidates(candidates, 5))
+
+
+def test_densest_of_one_candidate_is_that_candidate():
+    candidate = th.tensor([[[0.3, -0.7]]])
+    th.testing.assert_close(densest_candidates(candidate, n_keep=1), candidate)
+
+
+@pytest.mark.parametrize("n_neighbours", [0, 43])
+def test_densest_candidates_refuse_a_neighbour_count_outside_the_candidates(n_neighbours):
+    candidates, _ = _two_modes_and_stragglers()
+    with pytest.raises(ValueError, match=r"n_neighbours must lie in \[1, 42\] for 43 candidates"):
+        densest_candidates(candidates, n_keep=1, n_neighbours=n_neighbours)
+
+
+@pytest.mark.parametrize("algo_class", [CoQL, IDQL, DiffusionBC], ids=lambda algo_class: algo_class.__name__)
+def test_density_keep_fraction_hands_the_selection_only_the_densest_candidates(
+    algo_class, monkeypatch, tmp_path, good_bad_env, good_bad_dataset
+):
+    model = make_model(algo_class, good_bad_env, good_bad_dataset, policy_kwargs={"density_keep_fraction": 0.9})
+    model.save(tmp_path / "model")
+    policy = algo_class.load(tmp_path / "model").policy
+    assert policy.density_keep_fraction == 0.9
+    candidates, _ = _two_modes_and_stragglers()
+    monkeypatch.setattr(policy, "sample_candidates", lambda features, _: candidates.expand(len(features), -1, -1))
+    handed: list[th.Tensor] = []
+    select_action = policy.select_action
+
+    def spy(features, kept, deterministic, generator):
+        handed.append(kept)
+        return select_action(features, kept, deterministic, generator)
+
+    monkeypatch.setattr(policy, "select_action", spy)
+    for deterministic in (False, True):
+        policy.predict(OBSERVATIONS, deterministic=deterministic)
+    assert [kept.shape[1] for kept in handed] == [round(0.9 * 43)] * 2
+    assert all((kept.abs() > 0.5).all() for kept in handed), "a candidate between the modes reached the selection"
+
+
+def test_density_keep_fraction_outside_zero_one_is_refused(good_bad_env, good_bad_dataset):
+    with pytest.raises(ValueError, match=r"density_keep_fraction must lie in \(0, 1\] \(1: keep every candidate\)"):
+        make_model(CoQL, good_bad_env, good_bad_dataset, policy_kwargs={"density_keep_fraction": 0.0})

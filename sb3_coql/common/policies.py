@@ -21,7 +21,7 @@ from sb3_coql.common.chunking import (
 )
 from sb3_coql.common.critics import EnsembleCritic, ValueNetwork, twin_q_min
 from sb3_coql.common.diffusion import BetaScheduleName, DiffusionSchedule, NoisePredictionNetwork
-from sb3_coql.common.selection import select_by_energy
+from sb3_coql.common.selection import densest_candidates, select_by_energy
 from sb3_coql.common.type_aliases import NoisedPrediction
 
 # Keeps the normaliser finite for observation dimensions that never change in the dataset.
@@ -180,7 +180,9 @@ class DiffusionPolicy(OfflinePolicy):
     """
     Diffusion policy with energy-based action selection (Section 4.4): ``predict`` samples
     ``n_action_samples`` actions per observation in one batched pass and picks one by a softmax over Q
-    (the arg-max when ``deterministic=True``). Without a critic it returns one sampled action.
+    (the arg-max when ``deterministic=True``). Without a critic it returns one sampled action, and with
+    ``deterministic=True`` the policy's mode as ``n_action_samples`` samples estimate it: the sample where they are
+    densest (:func:`~sb3_coql.common.selection.densest_candidates`).
 
     With ``chunk_size`` H > 1 (Section 4.3) the actor denoises whole chunks of H actions, flattened to
     H * env_action_dim, and the critics score the flat chunks. ``predict`` still returns one action per call:
@@ -222,6 +224,14 @@ class DiffusionPolicy(OfflinePolicy):
         the Bidirectional Decoding paper) samples ``n_action_samples`` chunks at such a replan and takes one of the
         kept ones uniformly. 1 (default) keeps every candidate, as before; it can be changed on a loaded model
         (``model.policy.coherence_keep_fraction = 0.25``)
+    :param density_keep_fraction: keep only this share of the N candidates, those where the N samples are densest
+        (a k-nearest-neighbour estimate, :func:`~sb3_coql.common.selection.densest_candidates`), and select among
+        them. It drops the samples between the policy's modes, actions the data does not have (nav-opt's start,
+        between its two paths), where a critic extrapolates and where a policy without a critic strays from both
+        paths (README, "nav-opt in version 1 of the env"). With ``coherence_keep_fraction`` too, the coherent share
+        is taken among the densest. A policy without a critic then samples N actions and takes one of the kept ones
+        uniformly. 1 (default) keeps every candidate; it can be changed on a loaded model
+        (``model.policy.density_keep_fraction = 0.5``)
     :param n_inference_steps: denoiser calls per sampled action in ``predict``: None (default) is T, the whole
         DDPM chain; fewer than T samples by DDIM over that many evenly strided steps of the trained chain, without
         retraining. Saved with the model; it can be changed on a loaded model (``model.policy.n_inference_steps = 2``)
@@ -247,15 +257,19 @@ class DiffusionPolicy(OfflinePolicy):
         chunk_size: int = 1,
         n_action_steps: int | None = None,
         coherence_keep_fraction: float = 1.0,
+        density_keep_fraction: float = 1.0,
         n_inference_steps: int | None = None,
         use_actor_target: bool = False,
         **kwargs: Any,
     ):
-        if not 0.0 < coherence_keep_fraction <= 1.0:
-            raise ValueError(
-                f"coherence_keep_fraction must lie in (0, 1] (1: keep every candidate), got {coherence_keep_fraction}"
-            )
+        for name, fraction in (
+            ("coherence_keep_fraction", coherence_keep_fraction),
+            ("density_keep_fraction", density_keep_fraction),
+        ):
+            if not 0.0 < fraction <= 1.0:
+                raise ValueError(f"{name} must lie in (0, 1] (1: keep every candidate), got {fraction}")
         self.coherence_keep_fraction = coherence_keep_fraction
+        self.density_keep_fraction = density_keep_fraction
         self.use_actor_target = use_actor_target
         self.n_action_steps = resolve_n_action_steps(chunk_size, n_action_steps)
         self.chunk_size = chunk_size
@@ -318,6 +332,7 @@ class DiffusionPolicy(OfflinePolicy):
             chunk_size=self.chunk_size,
             n_action_steps=self.n_action_steps,
             coherence_keep_fraction=self.coherence_keep_fraction,
+            density_keep_fraction=self.density_keep_fraction,
             n_inference_steps=self.n_inference_steps,
             use_actor_target=self.use_actor_target,
         )
@@ -353,9 +368,12 @@ class DiffusionPolicy(OfflinePolicy):
     ) -> th.Tensor:
         """
         Energy-based selection among ``candidates`` (batch, N, action_dim); subclasses may weigh differently. Without
-        a critic (DiffusionBC) every candidate is a sample of the policy, so one is chosen uniformly.
+        a critic (DiffusionBC) every candidate is a sample of the policy, so one is chosen uniformly, or with
+        ``deterministic`` the densest, the samples' estimate of the policy's mode.
         """
         if not self.use_critic:
+            if deterministic:
+                return densest_candidates(candidates, n_keep=1)[:, 0]
             uniform = th.zeros(candidates.shape[:2], device=candidates.device)
             return select_by_energy(candidates, uniform, 0.0, False, generator)
         scores = self.candidate_scores(features, candidates)
@@ -366,9 +384,18 @@ class DiffusionPolicy(OfflinePolicy):
         """``n_action_samples`` candidates for every observation, sampled in one batched pass, then selection."""
         features = self.observation_features(observation)
         generator = self.sampling_generator()
-        if not self.use_critic:
+        if not self.use_critic and not deterministic and self.density_keep_fraction >= 1.0:
             return self.sample_actions(features, generator)
-        return self.select_action(features, self.sample_candidates(features, generator), deterministic, generator)
+        candidates = self.keep_densest(self.sample_candidates(features, generator))
+        return self.select_action(features, candidates, deterministic, generator)
+
+    def keep_densest(self, candidates: th.Tensor) -> th.Tensor:
+        """The ``density_keep_fraction`` share of the candidates (batch, N, action_dim) where they are densest, at
+        least one; all of them, unchanged, at 1."""
+        if self.density_keep_fraction >= 1.0:
+            return candidates
+        n_keep = max(1, round(self.density_keep_fraction * candidates.shape[1]))
+        return densest_candidates(candidates, n_keep)
 
     def sample_candidates(self, features: th.Tensor, generator: th.Generator) -> th.Tensor:
         """``n_action_samples`` actions for every row of ``features``, shape (batch, N, action_dim), in one pass."""
@@ -440,7 +467,7 @@ class DiffusionPolicy(OfflinePolicy):
         """Selection among the most coherent candidates where an episode continues, among all of them elsewhere."""
         features = self.observation_features(observation)
         generator = self.sampling_generator()
-        candidates = self.sample_candidates(features, generator)
+        candidates = self.keep_densest(self.sample_candidates(features, generator))
         chosen = th.empty(candidates.shape[0], candidates.shape[2], device=candidates.device)
         rows = th.as_tensor(continuing, device=candidates.device)
         if not rows.all():

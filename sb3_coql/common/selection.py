@@ -1,4 +1,7 @@
-"""Energy-based action selection (Section 4.4): pick one of N candidate actions by a softmax over their Q-values."""
+"""Energy-based action selection (Section 4.4): pick one of N candidate actions by a softmax over their Q-values;
+and, for a policy without a critic, the candidate where the policy's samples are densest."""
+
+import math
 
 import torch as th
 
@@ -74,3 +77,40 @@ def select_by_energy(
             probabilities = th.where(weights.sum(dim=1, keepdim=True) > 0, weights, best)
         index = th.multinomial(probabilities, 1, generator=generator).squeeze(1)
     return candidates[th.arange(candidates.shape[0], device=candidates.device), index]
+
+
+def default_n_neighbours(n_candidates: int) -> int:
+    """k = round(sqrt(N)), the usual choice for a k-nearest-neighbour density estimate from N samples
+    (Loftsgaarden and Quesenberry, 1965), at most N - 1."""
+    return max(0, min(n_candidates - 1, round(math.sqrt(n_candidates))))
+
+
+def densest_candidates(candidates: th.Tensor, n_keep: int, n_neighbours: int | None = None) -> th.Tensor:
+    """
+    The ``n_keep`` candidates of highest estimated density among the N samples of each observation: a
+    k-nearest-neighbour estimate, density ~ 1 / r_k^d with r_k the distance to the k-th nearest other candidate,
+    so the smallest r_k first. No bandwidth to choose: r_k adapts to the samples' spread, and the ranking does not
+    change with the actions' scale.
+
+    Used as the mode of a diffusion policy without a critic (``deterministic=True``): a sample between two modes
+    of the data (e.g. the two slits of the navigation task, where the data has no action) has few neighbours and
+    is not chosen, while the mean of the samples would be exactly such an action.
+
+    :param candidates: sampled actions (or flat chunks), shape (batch, N, action_dim)
+    :param n_keep: how many candidates to keep per observation, 1 <= n_keep <= N
+    :param n_neighbours: k (default :func:`default_n_neighbours`), 1 <= k < N
+    :return: the kept candidates, shape (batch, n_keep, action_dim), densest first
+    """
+    n_candidates = candidates.shape[1]
+    if n_neighbours is None:
+        n_neighbours = default_n_neighbours(n_candidates)
+    if n_candidates > 1 and not 1 <= n_neighbours < n_candidates:
+        raise ValueError(
+            f"n_neighbours must lie in [1, {n_candidates - 1}] for {n_candidates} candidates, got {n_neighbours}"
+        )
+    # Exact distances (not the matrix-product form) so that equal candidates are at distance 0 and ties repeat.
+    distances = th.cdist(candidates, candidates, compute_mode="donot_use_mm_for_euclid_dist")
+    # Column 0 of each sorted row is the candidate itself, at distance 0.
+    radius = distances.sort(dim=2).values[:, :, min(n_neighbours, n_candidates - 1)]
+    index = radius.topk(n_keep, dim=1, largest=False).indices
+    return th.gather(candidates, 1, index.unsqueeze(-1).expand(-1, -1, candidates.shape[-1]))

@@ -24,7 +24,8 @@ class DiffusionBC(OfflineAlgorithm):
     demonstrations as in Diffusion Policy (Chi et al. 2023, https://arxiv.org/abs/2303.04137). The DDPM
     policy minimises the denoising loss (Eq. 4) on the dataset's actions: no reward is read, no critic is
     built, so on mixed-quality data it reproduces the data's mixture. ``predict`` runs the reverse chain
-    once per observation (there is no critic to choose among candidates; ``deterministic`` changes nothing).
+    once per observation (there is no critic to choose among candidates); ``deterministic=True`` takes the
+    densest of ``n_action_samples`` samples, the policy's mode as they estimate it.
 
     Defaults: the behaviour policy of IDQL (Hansen-Estruch et al. 2023), which is this same loss: T = 5,
     VP schedule, lr 3e-4 with a cosine decay, batch 256; the Mish MLP [256, 256, 256] of Diffusion-QL.

@@ -12,9 +12,12 @@ class DiffusionBCPolicy(DiffusionPolicy):
     """
     Policy class for DiffusionBC: :class:`~sb3_coql.common.policies.DiffusionPolicy` without Q or V
     (``use_critic=False, use_value_function=False``). With no critic to score candidates, ``predict``
-    runs the reverse chain once per observation; ``deterministic`` changes nothing, since a diffusion
-    policy has no tractable mode. With chunks and ``coherence_keep_fraction < 1``, a replan within an episode
-    samples ``n_action_samples`` chunks and takes one of those closest to the previous chunk's unexecuted actions.
+    runs the reverse chain once per observation. A diffusion policy has no tractable mode, so
+    ``deterministic=True`` estimates it: it samples ``n_action_samples`` actions and takes the one where they are
+    densest (a k-nearest-neighbour estimate, :func:`~sb3_coql.common.selection.densest_candidates`), never an
+    average of modes. With chunks and ``coherence_keep_fraction < 1``, a replan within an episode samples
+    ``n_action_samples`` chunks and takes one of those closest to the previous chunk's unexecuted actions (with
+    ``deterministic=True``, the densest of those).
 
     :param observation_space: Observation space
     :param action_space: Action space (a Box)
