@@ -16,8 +16,9 @@ chosen actions head for, and how decisively the first action does (``navigation_
   chunk's unexecuted actions), for chunked models that select among candidates;
 - the densest of N samples (``deterministic=True``), for models without a critic: the sample with the most
   neighbours among ``n_action_samples``, never one between the two slits' modes;
-- the densest half (``density_keep_fraction`` 0.5), for models with a critic: the stochastic selection among the
-  half of the candidates where they are densest, so that the critic never scores an action between the modes.
+- for models with a critic: the arg-max over Q (``deterministic=True``), and both selections among the densest
+  half of the candidates (``density_keep_fraction`` 0.5), so that the critic never scores an action between the
+  modes.
 
     python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
     python benchmarks/navigation_opt_failures.py --only chunked/BC single/DiffusionBC   # the committed report's
@@ -87,7 +88,12 @@ def execution_rules(policy) -> list[Rule]:
             coherent = Rule(f"coherent {COHERENT_KEEP_FRACTION:g}", k, coherence_keep_fraction=COHERENT_KEEP_FRACTION)
             rules.append(coherent)
     if selects:
-        rules.append(Rule(f"densest {DENSITY_KEEP_FRACTION:g}", k, density_keep_fraction=DENSITY_KEEP_FRACTION))
+        densest = f"densest {DENSITY_KEEP_FRACTION:g}"
+        rules += [
+            Rule("arg-max", k, deterministic=True),
+            Rule(densest, k, density_keep_fraction=DENSITY_KEEP_FRACTION),
+            Rule(f"{densest}, arg-max", k, deterministic=True, density_keep_fraction=DENSITY_KEEP_FRACTION),
+        ]
     if not policy.use_critic:
         rules.append(Rule(f"densest of {policy.n_action_samples} samples", k, deterministic=True))
     return rules

@@ -393,9 +393,11 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     single_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2")
     chunked_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
     assert [rule.name for rule in failures.execution_rules(chunked_critic.policy)] == [
-        "table's rule", "whole chunks (k = 4)", "coherent 0.25", "densest 0.5",
+        "table's rule", "whole chunks (k = 4)", "coherent 0.25", "arg-max", "densest 0.5", "densest 0.5, arg-max",
     ]
-    assert failures.execution_rules(chunked_critic.policy)[-1].density_keep_fraction == 0.5
+    assert [rule[3:] for rule in failures.execution_rules(chunked_critic.policy)[-3:]] == [
+        (True, 1.0), (False, 0.5), (True, 0.5),
+    ]
     assert [rule[1:4] for rule in failures.execution_rules(chunked_bc.policy)] == [
         (2, 1.0, False), (4, 1.0, False), (2, 1.0, True),
     ]
