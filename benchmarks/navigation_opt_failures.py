@@ -182,6 +182,25 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
     return lines
 
 
+def row_key(row: dict[str, Any]) -> tuple[str, int, str]:
+    return row["model"], row["seed"], row["rule"]
+
+
+def saved_rows(output: Path) -> list[dict[str, Any]]:
+    results = output.with_suffix(".json")
+    return json.loads(results.read_text())["rows"] if results.exists() else []
+
+
+def write_rows(output: Path, rows: Sequence[dict[str, Any]], n_episodes: int, echo: bool) -> list[dict[str, Any]]:
+    """Write the rows on disk with ``rows`` added (replacing the same model, seed and rule), so that two invocations
+    (one per core, different models) each keep the other's rows; returns what was written."""
+    added = {row_key(row) for row in rows}
+    merged = [row for row in saved_rows(output) if row_key(row) not in added] + list(rows)
+    write_report({**run_metadata("navigation_opt_failures"), "rows": merged}, output, report(merged, n_episodes),
+                 echo=echo)
+    return merged
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
@@ -190,9 +209,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--model-dir", default=os.path.expanduser("~/.cache/sb3_coql/opt_failures"))
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
-    results = OUTPUT.with_suffix(".json")
-    rows = json.loads(results.read_text())["rows"] if results.exists() else []
-    done = {(row["model"], row["seed"], row["rule"]) for row in rows}
+    done = {row_key(row) for row in saved_rows(OUTPUT)}
+    rows: list[dict[str, Any]] = []
     models = [(table, label) for table, label in MODELS if args.only is None or f"{table}/{label}" in args.only]
     for table, label in [] if args.report_only else models:
         for seed in args.seeds:
@@ -211,9 +229,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                 rows.append(row)
                 print({key: row[key] for key in ("model", "seed", "rule", "failures", "failures_with_a_mode_switch",
                                                   "mean_return", "reproduced")}, flush=True)
-                write_report({**run_metadata("navigation_opt_failures"), "rows": rows}, OUTPUT,
-                             report(rows, args.n_episodes), echo=False)
-    write_report({**run_metadata("navigation_opt_failures"), "rows": rows}, OUTPUT, report(rows, args.n_episodes))
+                write_rows(OUTPUT, rows, args.n_episodes, echo=False)
+    write_rows(OUTPUT, rows, args.n_episodes, echo=True)
 
 
 if __name__ == "__main__":

@@ -382,7 +382,7 @@ def test_diffusion_bc_runs_record_their_arg_max_rule_and_older_runs_say_theirs()
     ]
 
 
-def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_seeds():
+def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_seeds(tmp_path):
     import gymnasium as gym
 
     from sb3_coql import IDQL, DiffusionBC
@@ -413,6 +413,13 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
             "share_hitting_wall_between_slits": n_failures / 100, "mode_switches_per_episode": 0.1,
             "mean_return": -25.0 - 0.88 * n_failures,
         }
+
+    # Two invocations (one per core) each add their rows to what the other wrote.
+    output = tmp_path / "opt_failures"
+    failures.write_rows(output, [row(0, 0, 0), row(1, 2, 2)], 100, echo=False)
+    written = failures.write_rows(output, [row(2, 0, 0), {**row(1, 2, 2), "failures": 3}], 100, echo=False)
+    assert [(item["seed"], item["failures"]) for item in written] == [(0, 0), (2, 0), (1, 3)]
+    assert failures.saved_rows(output) == written
 
     lines = failures.report([row(0, 0, 0), row(1, 2, 2), row(2, 0, 0)], 100)
     line = next(line for line in lines if line.startswith("| BC, chunked"))
