@@ -23,6 +23,10 @@ chosen actions head for, and how decisively the first action does (``navigation_
     python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
     python benchmarks/navigation_opt_failures.py --only chunked/BC single/DiffusionBC   # the committed report's
     python benchmarks/navigation_opt_failures.py --report-only
+    python benchmarks/navigation_opt_failures.py --only single/IDQL --dataset navigation/noisy-v1   # a control
+
+``--dataset`` plays the tables' runs on another dataset (one whose table runs are committed) with the same rules:
+the control for a rule that helps on nav-opt, where improving on the data may need the rare candidates.
 
 Writes ``benchmarks/results/navigation/opt_failures.{json,md}``; each row records whether its model reproduced the
 table's run (``reproduced``).
@@ -46,6 +50,7 @@ from navigation_tables import (
     interval_estimate,
     run_name,
     run_spec,
+    short_name,
     table_variants,
     train_and_evaluate,
 )
@@ -99,20 +104,20 @@ def execution_rules(policy) -> list[Rule]:
     return rules
 
 
-def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[Any, bool]:
-    """The table's run of (``label``, seed) trained again and kept, and whether its curve and 50 final episodes
-    are the table's own."""
+def trained_model(table: str, label: str, seed: int, model_dir: Path, dataset: str = DATASET) -> tuple[Any, bool]:
+    """The table's run of (``label``, seed) on ``dataset`` trained again and kept, and whether its curve and 50
+    final episodes are the table's own."""
     from sb3_coql import ALGORITHMS
 
     variant = table_variant(table, label)
-    name = run_name(variant, DATASET, seed, QUICK.name)
+    name = run_name(variant, dataset, seed, QUICK.name)
     # The run's record beside its model: the same as the table's committed run, so a cache, not a result.
     path = model_dir / table / name
     model_path = path.with_suffix(".zip")
     if not (path.exists() and model_path.exists()):
         path.parent.mkdir(parents=True, exist_ok=True)
         job = {
-            "spec": run_spec(variant, DATASET, seed, QUICK), "label": label, "key": variant.key,
+            "spec": run_spec(variant, dataset, seed, QUICK), "label": label, "key": variant.key,
             "budget": QUICK.name, "path": str(path), "device": "cpu", "model_path": str(model_path),
         }
         train_and_evaluate(job)
@@ -126,7 +131,7 @@ def trained_model(table: str, label: str, seed: int, model_dir: Path) -> tuple[A
     return ALGORITHMS[variant.algo].load(model_path, device="cpu"), reproduced
 
 
-def play(model, rule: Rule, n_episodes: int, seed: int) -> dict[str, Any]:
+def play(model, rule: Rule, n_episodes: int, seed: int, dataset: str = DATASET) -> dict[str, Any]:
     """``diagnose`` under one execution rule (the model's own k and density share restored after)."""
     policy = model.policy
     saved = policy.n_action_steps, policy.density_keep_fraction
@@ -134,16 +139,19 @@ def play(model, rule: Rule, n_episodes: int, seed: int) -> dict[str, Any]:
     try:
         return diagnose(
             model, rule.deterministic, n_episodes, seed, None, None,
-            coherence_keep_fraction=rule.coherence_keep_fraction, env_id=navigation_env_id(DATASET),
+            coherence_keep_fraction=rule.coherence_keep_fraction, env_id=navigation_env_id(dataset),
         )
     finally:
         policy.n_action_steps, policy.density_keep_fraction = saved
 
 
 def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
-    """One line per (model, rule): failures pooled over seeds, per seed, and what the failed episodes did."""
+    """One line per (dataset, model, rule): failures pooled over seeds, per seed, and what the failed episodes
+    did."""
+    names = dict.fromkeys(row["dataset"] for row in rows) or [DATASET]
+    datasets = ", ".join(f"`{name}` in `{navigation_env_id(name)}`" for name in names)
     lines = [
-        f"`{DATASET}` (`{navigation_env_id(DATASET)}`), the tables' quick runs trained again (10,000 gradient steps, "
+        f"{datasets}: the tables' quick runs trained again (10,000 gradient steps, "
         f"the zoo settings), {n_episodes} episodes per seed and rule (env seeds "
         "1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
         "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
@@ -151,15 +159,16 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         "",
         "**Failures, by model and execution rule**",
         "",
-        "| model | rule | seeds | same model as the table's run | failure rate | failures per seed | seeds without a "
+        "| dataset | model | rule | seeds | same model as the table's run | failure rate | failures per seed | "
+        "seeds without a "
         "failure | failures ending between the slits | failed / successful episodes with a switch | failed / "
         f"successful episodes starting hesitantly (first action's abs(y) < {HESITANT_ABS_Y:g}) | switches per "
         "episode | return |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    keys = list(dict.fromkeys((row["model"], row["rule"]) for row in rows))
-    for model, rule in keys:
-        cell = [row for row in rows if (row["model"], row["rule"]) == (model, rule)]
+    keys = list(dict.fromkeys((row["dataset"], row["model"], row["rule"]) for row in rows))
+    for dataset, model, rule in keys:
+        cell = [row for row in rows if (row["dataset"], row["model"], row["rule"]) == (dataset, model, rule)]
         failures = [row["failures"] for row in cell]
         episodes = sum(row["n_episodes"] for row in cell)
         rate, low, high = interval_estimate([row["failures"] / row["n_episodes"] for row in cell])
@@ -171,7 +180,8 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         between = sum(round(row["share_hitting_wall_between_slits"] * row["n_episodes"]) for row in cell)
         interval = MISSING if low is None else f"[{low:.3f}, {high:.3f}]"
         lines.append(
-            f"| {model} | {rule} | {len(cell)} | {sum(row['reproduced'] for row in cell)} of {len(cell)} | "
+            f"| {short_name(dataset)} | {model} | {rule} | {len(cell)} | "
+            f"{sum(row['reproduced'] for row in cell)} of {len(cell)} | "
             f"{rate:.3f} {interval} ({failed} of {episodes}) | {', '.join(map(str, failures))} | "
             f"{sum(f == 0 for f in failures)} | {between} of {failed} | "
             f"{with_switch} of {failed} / {successes_with_switch} of {succeeded} | "
@@ -182,8 +192,8 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
     return lines
 
 
-def row_key(row: dict[str, Any]) -> tuple[str, int, str]:
-    return row["model"], row["seed"], row["rule"]
+def row_key(row: dict[str, Any]) -> tuple[str, str, int, str]:
+    return row["dataset"], row["model"], row["seed"], row["rule"]
 
 
 def saved_rows(output: Path) -> list[dict[str, Any]]:
@@ -206,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--only", nargs="+", default=None, help="models to run, as 'table/row' (e.g. chunked/BC)")
     parser.add_argument("--n-episodes", type=int, default=200)
+    parser.add_argument("--dataset", default=DATASET, help="the tables' dataset whose runs are played")
     parser.add_argument("--model-dir", default=os.path.expanduser("~/.cache/sb3_coql/opt_failures"))
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
@@ -215,16 +226,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     for table, label in [] if args.report_only else models:
         for seed in args.seeds:
             name = f"{label}, {table}"
-            model, reproduced = trained_model(table, label, seed, Path(args.model_dir))
+            model, reproduced = trained_model(table, label, seed, Path(args.model_dir), args.dataset)
             for rule in execution_rules(model.policy):
-                if (name, seed, rule.name) in done:
+                if (args.dataset, name, seed, rule.name) in done:
                     continue
                 row = {
-                    "model": name, "table": table, "configuration": label, "dataset": DATASET, "seed": seed,
+                    "model": name, "table": table, "configuration": label, "dataset": args.dataset, "seed": seed,
                     "rule": rule.name,
                     **{key: value for key, value in rule._asdict().items() if key != "name"},
                     "n_episodes": args.n_episodes, "reproduced": reproduced,
-                    **play(model, rule, args.n_episodes, seed),
+                    **play(model, rule, args.n_episodes, seed, args.dataset),
                 }
                 rows.append(row)
                 print({key: row[key] for key in ("model", "seed", "rule", "failures", "failures_with_a_mode_switch",

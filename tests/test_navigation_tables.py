@@ -407,7 +407,8 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
 
     def row(seed, n_failures, with_switch):
         return {
-            "model": "BC, chunked", "rule": "table's rule", "seed": seed, "n_episodes": 100, "reproduced": True,
+            "dataset": "navigation/opt-v2", "model": "BC, chunked", "rule": "table's rule", "seed": seed,
+            "n_episodes": 100, "reproduced": True,
             "failures": n_failures, "failures_with_a_mode_switch": with_switch, "successes_with_a_mode_switch": 1,
             "failures_with_a_hesitant_start": n_failures, "successes_with_a_hesitant_start": 0,
             "share_hitting_wall_between_slits": n_failures / 100, "mode_switches_per_episode": 0.1,
@@ -422,8 +423,8 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     assert failures.saved_rows(output) == written
 
     lines = failures.report([row(0, 0, 0), row(1, 2, 2), row(2, 0, 0)], 100)
-    line = next(line for line in lines if line.startswith("| BC, chunked"))
-    cells = [cell.strip() for cell in line.strip("|").split("|")]
+    line = next(line for line in lines if line.startswith("| nav-opt | BC, chunked"))
+    cells = [cell.strip() for cell in line.strip("|").split("|")][1:]
     assert cells[2:4] == ["3", "3 of 3"]
     assert cells[4].startswith("0.007 [") and cells[4].endswith("(2 of 300)")
     assert cells[5:10] == ["0, 2, 0", "2", "2 of 2", "2 of 2 / 3 of 298", "2 of 2 / 0 of 298"]
