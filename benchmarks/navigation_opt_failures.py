@@ -148,11 +148,13 @@ def play(model, rule: Rule, n_episodes: int, seed: int, dataset: str = DATASET) 
 def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
     """One line per (dataset, model, rule): failures pooled over seeds, per seed, and what the failed episodes
     did."""
-    names = dict.fromkeys(row["dataset"] for row in rows) or [DATASET]
-    datasets = ", ".join(f"`{name}` in `{navigation_env_id(name)}`" for name in names)
+    episodes = {row["dataset"]: row["n_episodes"] for row in rows} or {DATASET: n_episodes}
+    datasets = ", ".join(
+        f"`{name}` in `{navigation_env_id(name)}` ({count} episodes per seed and rule)"
+        for name, count in episodes.items()
+    )
     lines = [
-        f"{datasets}: the tables' quick runs trained again (10,000 gradient steps, "
-        f"the zoo settings), {n_episodes} episodes per seed and rule (env seeds "
+        f"{datasets}: the tables' quick runs trained again (10,000 gradient steps, the zoo settings; env seeds "
         "1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
         "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
         "before. Failure rate: pooled over the seeds' episodes; interval over seeds (rliable).",
