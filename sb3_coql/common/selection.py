@@ -1,5 +1,6 @@
 """Energy-based action selection (Section 4.4): pick one of N candidate actions by a softmax over their Q-values;
-and, for a policy without a critic, the candidate where the policy's samples are densest."""
+and the candidates where the policy's samples are densest (the mode of a policy without a critic, and the share of
+the candidates any selection may keep, ``density_keep_fraction``)."""
 
 import math
 
