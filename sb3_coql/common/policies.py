@@ -231,7 +231,10 @@ class DiffusionPolicy(OfflinePolicy):
         paths (README, "nav-opt in version 1 of the env"). With ``coherence_keep_fraction`` too, the coherent share
         is taken among the densest. A policy without a critic then samples N actions and takes one of the kept ones
         uniformly. 1 (default) keeps every candidate; it can be changed on a loaded model
-        (``model.policy.density_keep_fraction = 0.5``)
+        (``model.policy.density_keep_fraction = 0.5``). Off by default, from benchmarks/navigation_opt_failures.py
+        (IDQL, 5 seeds): at 0.5 it removed every failure on nav-opt (0 of 1,000 episodes, softmax and arg-max,
+        single and chunked), but on the noisy nav-slow-noisy the softmax among the densest half failed 216 of 250
+        episodes where the plain softmax failed 19
     :param n_inference_steps: denoiser calls per sampled action in ``predict``: None (default) is T, the whole
         DDPM chain; fewer than T samples by DDIM over that many evenly strided steps of the trained chain, without
         retraining. Saved with the model; it can be changed on a loaded model (``model.policy.n_inference_steps = 2``)
