@@ -125,9 +125,8 @@ def trained_model(table: str, label: str, seed: int, model_dir: Path, dataset: s
     table_run = json.loads((NAVIGATION_RESULTS / table / "runs" / name).read_text())
     # The table's rule, the stochastic selection: the arg-max column of runs recorded before DiffusionBC's
     # densest-sample rule drew one sample.
-    reproduced = record["final"]["stochastic"] == table_run["final"]["stochastic"] and record["curve"][
-        "mean_return"
-    ] == table_run["curve"]["mean_return"]
+    same_final = record["final"]["stochastic"] == table_run["final"]["stochastic"]
+    reproduced = same_final and record["curve"]["mean_return"] == table_run["curve"]["mean_return"]
     return ALGORITHMS[variant.algo].load(model_path, device="cpu"), reproduced
 
 

@@ -193,10 +193,9 @@ FULL = Budget("full", 30_000, 2000, 20, 50, SEEDS)
 COQL = Variant("CoQL", "coql")
 # DiffusionBC's arg-max column (``deterministic=True``), as its runs record it.
 DENSEST_RULE = "the densest of its samples"
-# What a run that recorded no selection settings played, by algorithm.
+# What a run that recorded no selection settings played, by algorithm (any other: no candidates to choose from).
 NO_SELECTION = {
     "diffusion_bc": "one sample, arg-max too (recorded before deterministic=True took the densest of N samples)",
-    "iql": "no candidates to choose from",
 }
 # Eq. 11's weight on the data's action noised to t - 1 instead of the policy's reverse step (beyond the paper).
 COQL_FORWARD_WEIGHTS = Variant("CoQL, forward weights", "coql", {"weighted_action": "forward"})

@@ -176,6 +176,11 @@ class OfflinePolicy(BasePolicy):
         self.training = mode
 
 
+def kept_count(fraction: float, n_candidates: int) -> int:
+    """How many of ``n_candidates`` a ``*_keep_fraction`` keeps: the nearest whole number, at least one."""
+    return max(1, round(fraction * n_candidates))
+
+
 class DiffusionPolicy(OfflinePolicy):
     """
     Diffusion policy with energy-based action selection (Section 4.4): ``predict`` samples
@@ -397,8 +402,7 @@ class DiffusionPolicy(OfflinePolicy):
         least one; all of them, unchanged, at 1."""
         if self.density_keep_fraction >= 1.0:
             return candidates
-        n_keep = max(1, round(self.density_keep_fraction * candidates.shape[1]))
-        return densest_candidates(candidates, n_keep)
+        return densest_candidates(candidates, kept_count(self.density_keep_fraction, candidates.shape[1]))
 
     def sample_candidates(self, features: th.Tensor, generator: th.Generator) -> th.Tensor:
         """``n_action_samples`` actions for every row of ``features``, shape (batch, N, action_dim), in one pass."""
@@ -475,7 +479,7 @@ class DiffusionPolicy(OfflinePolicy):
         rows = th.as_tensor(continuing, device=candidates.device)
         if not rows.all():
             chosen[~rows] = self.select_action(features[~rows], candidates[~rows], deterministic, generator)
-        n_keep = max(1, round(self.coherence_keep_fraction * candidates.shape[1]))
+        n_keep = kept_count(self.coherence_keep_fraction, candidates.shape[1])
         coherent = most_coherent_candidates(candidates[rows], tails.to(candidates.device)[rows], n_keep)
         chosen[rows] = self.select_action(features[rows], coherent, deterministic, generator)
         return chosen
