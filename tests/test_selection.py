@@ -204,6 +204,17 @@ def test_densest_candidates_do_not_depend_on_the_actions_scale():
     th.testing.assert_close(densest_candidates(10.0 * candidates, n_keep=5), 10.0 * densest_candidates(candidates, 5))
 
 
+def test_densest_candidates_rank_the_most_concentrated_component_first():
+    # nav-slow-noisy's failure under the density filter: one speed per demonstration, its noisy actions scaled by it,
+    # so the slowest demonstrations' actions are the densest and the densest half is the slow candidates.
+    generator = th.Generator().manual_seed(0)
+    speeds = th.tensor([0.2, 1.0]).repeat_interleave(32)
+    actions = speeds[:, None] * (th.tensor([1.0, 0.0]) + 0.9 * th.randn(64, 2, generator=generator))
+    kept = densest_candidates(actions.unsqueeze(0), n_keep=32)[0]
+    slow = (kept.unsqueeze(1) == actions[:32].unsqueeze(0)).all(dim=2).any(dim=1)
+    assert slow.float().mean() >= 0.8, f"only {slow.float().mean():.2f} of the densest half are slow candidates"
+
+
 def test_densest_of_one_candidate_is_that_candidate():
     candidate = th.tensor([[[0.3, -0.7]]])
     th.testing.assert_close(densest_candidates(candidate, n_keep=1), candidate)

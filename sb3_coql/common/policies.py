@@ -239,7 +239,11 @@ class DiffusionPolicy(OfflinePolicy):
         (``model.policy.density_keep_fraction = 0.5``). Off by default, from benchmarks/navigation_opt_failures.py
         (IDQL, 5 seeds): at 0.5 it removed every failure on nav-opt (0 of 1,000 episodes, softmax and arg-max,
         single and chunked), but on the noisy nav-slow-noisy the softmax among the densest half failed 216 of 250
-        episodes where the plain softmax failed 19
+        episodes where the plain softmax failed 19. The density ranks the most concentrated part of the policy's
+        distribution first, whatever the critic says: nav-slow-noisy draws a speed per episode and an episode's
+        actions spread with its speed, so the densest half is the slowest candidates, with half the lateral step at
+        the start (benchmarks/navigation_density_filter.py). Use it where the data's good actions are its most
+        concentrated ones
     :param n_inference_steps: denoiser calls per sampled action in ``predict``: None (default) is T, the whole
         DDPM chain; fewer than T samples by DDIM over that many evenly strided steps of the trained chain, without
         retraining. Saved with the model; it can be changed on a loaded model (``model.policy.n_inference_steps = 2``)
