@@ -31,7 +31,7 @@ import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from navigation_opt_failures import DENSITY_KEEP_FRACTION, SEEDS, trained_model
-from navigation_tables import NAVIGATION_RESULTS, interval_estimate, short_name
+from navigation_tables import NAVIGATION_RESULTS, format_interval, interval_cell, short_name
 from results_io import run_metadata, write_report
 from sb3_coql.common.policies import kept_count
 from sb3_coql.common.selection import densest_candidates
@@ -73,8 +73,7 @@ def candidate_statistics(model, states: np.ndarray, seed: int) -> dict[str, floa
 
 
 def cell(values: Sequence[float]) -> str:
-    mean, low, high = interval_estimate(values)
-    return f"{mean:.2f}" if low is None else f"{mean:.2f} [{low:.2f}, {high:.2f}]"
+    return format_interval(interval_cell(values), ".2f")
 
 
 def report(rows: Sequence[dict[str, Any]]) -> list[str]:
