@@ -27,8 +27,9 @@ REPO = Path(__file__).resolve().parent.parent
 DOCS = REPO / "docs"  # the figures the README shows
 # Versions recorded with every report (distribution names, as pip knows them).
 PACKAGES = ("torch", "stable-baselines3", "sb3-coql", "numpy", "gymnasium", "minari")
-# Results being written are no change to the code that measured them.
-NOT_CODE = ":(exclude)benchmarks/results"
+# Results being written are no change to the code that measured them: the result files, and the figures the
+# benchmarks draw from them for the README (a table's invocation redraws its figure before it writes its report).
+NOT_CODE = (":(exclude)benchmarks/results", ":(exclude,glob)docs/*.png")
 MAX_CHANGED_FILES = 20
 
 
@@ -94,12 +95,12 @@ def _git(*arguments: str) -> str:
 
 def code_version() -> dict[str, Any]:
     """
-    The git commit of the code that ran and whether the tree differed from it (files under ``benchmarks/results``
-    aside). Without git or outside a checkout: ``commit`` None and the reason.
+    The git commit of the code that ran and whether the tree differed from it (:data:`NOT_CODE` aside: the result
+    files and the figures in ``docs/``). Without git or outside a checkout: ``commit`` None and the reason.
     """
     try:
         commit = _git("rev-parse", "HEAD").strip()
-        changed = [line[3:] for line in _git("status", "--porcelain", "--", ".", NOT_CODE).splitlines()]
+        changed = [line[3:] for line in _git("status", "--porcelain", "--", ".", *NOT_CODE).splitlines()]
     except (OSError, subprocess.SubprocessError) as error:
         return {"commit": None, "dirty": None, "error": f"git failed: {error}"}
     return {"commit": commit, "dirty": bool(changed), "changed_files": changed[:MAX_CHANGED_FILES]}
