@@ -79,6 +79,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_coql.common.offline_algorithm import cosine_decay
 from sb3_coql.datasets.navigation import navigation_env_id
 from sb3_coql.envs.navigation import optimal_return
 from sb3_coql.files import atomic_write_text
@@ -967,17 +968,36 @@ def decays_actor_lr(run: dict[str, Any]) -> bool:
     return "actor_lr_decay_steps" in arguments and arguments.get("actor_lr_decay", True) is not False
 
 
+def decaying_runs(runs: Sequence[dict], variant: Variant) -> list[dict]:
+    return [run for run in runs if run["variant"] == variant.key and run["chunk_size"] == variant.chunk_size
+            and decays_actor_lr(run)]
+
+
 def decay_text(runs: Sequence[dict], variants: Sequence[Variant]) -> str:
     """Which rows' actors decayed their learning rate over the run, read from the runs themselves."""
-    labels = [
-        v.label for v in variants
-        if any(decays_actor_lr(run) for run in runs if run["variant"] == v.key and run["chunk_size"] == v.chunk_size)
-    ]
+    labels = [v.label for v in variants if decaying_runs(runs, v)]
     if not labels:
         return "no actor learning-rate decay"
     if len(labels) == len(variants):
         return "every actor's learning rate decays (cosine) over the run"
     return "the actor's learning rate decays (cosine) over the run for " + ", ".join(labels) + " only"
+
+
+def decay_caveat(runs: Sequence[dict], variants: Sequence[Variant], window: dict[str, Any]) -> str:
+    """Why a flat last fifth does not show convergence for a row whose actor's learning rate decays to 0 at the end
+    of its run: the compared steps are trained at a small share of the rate, whatever a longer run would gain."""
+    decaying = {v.label: decaying_runs(runs, v) for v in variants}
+    decaying = {label: found for label, found in decaying.items() if found}
+    if not decaying:
+        return ""
+    first_step = window["before_steps"][0]
+    rate = max(cosine_decay(first_step, run["hyperparameters"]["actor_lr_decay_steps"])
+               for found in decaying.values() for run in found)
+    return (
+        f" Not for the rows whose actor's learning rate decays to 0 at the end of the run ({'; '.join(decaying)}): "
+        f"from step {first_step} on they train at {rate:.0%} of it or less, so a flat cell there can be the schedule, "
+        "not convergence; the longer budget (`--full`) is the test."
+    )
 
 
 def evaluation_envs_text(datasets: Sequence[str]) -> str:
@@ -1049,7 +1069,8 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             f"{windows[0]['before_steps']}), mean over seeds [{CONFIDENCE:.0%} interval]: \"rising\" or "
             f"\"falling\" where the interval excludes 0 and the change is at least "
             f"{MATERIAL_CHANGE['success_rate']:.2f}, else \"flat\"; a cell of one seed has no interval and no verdict. "
-            "The budget is converged for a row whose cells are flat.",
+            "A row whose cells are flat has stopped improving at this budget."
+            + decay_caveat(runs, variants, windows[0]),
             "",
             *late_change_table(cells, variants, datasets, "success_rate"),
         ]

@@ -203,6 +203,18 @@ def test_a_curve_is_flat_unless_its_last_fifth_moved_materially_on_every_resampl
     assert tables.late_change(runs_with([(0.9, 0.5)]), "success_rate")["verdict"] == "one seed, no verdict"
 
 
+def test_a_flat_verdict_is_qualified_for_the_rows_whose_learning_rate_decays_to_the_end_of_the_run():
+    variants = {variant.label: variant for variant in tables.table_variants("single")}
+    idql, diffusion_ql = variants["IDQL"], variants["DiffusionQL"]
+    runs = [finished_run(idql, 0, 1.0, -26.0), finished_run(diffusion_ql, 0, 1.0, -26.0)]
+    assert runs[0]["hyperparameters"]["actor_lr_decay_steps"] == BUDGET.steps
+    assert not tables.decays_actor_lr(runs[1])
+    # The window starts at 70 % of the run: cos decay leaves 0.5 * (1 + cos(0.7 pi)) = 21 % of the rate.
+    caveat = tables.decay_caveat(runs, [idql, diffusion_ql], {"before_steps": [14, 16]})
+    assert "(IDQL)" in caveat and "from step 14 on they train at 21% of it or less" in caveat
+    assert tables.decay_caveat(runs[1:], [idql, diffusion_ql], {"before_steps": [14, 16]}) == ""
+
+
 def test_the_successful_episodes_return_leaves_the_failures_out():
     assert tables.success_return([-26.0, -26.0, -100.0], [True, True, False]) == -26.0
     assert tables.success_return([-100.0, -120.0], [False, False]) is None
