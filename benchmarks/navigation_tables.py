@@ -996,7 +996,7 @@ def decay_caveat(runs: Sequence[dict], variants: Sequence[Variant], window: dict
     return (
         f" Not for the rows whose actor's learning rate decays to 0 at the end of the run ({'; '.join(decaying)}): "
         f"from step {first_step} on they train at {rate:.0%} of it or less, so a flat cell there can be the schedule, "
-        "not convergence; the longer budget (`--full`) is the test."
+        "not convergence; a longer budget is the test."
     )
 
 
