@@ -4,7 +4,7 @@
 selection removes every failure on nav-opt-v2 and multiplies them on nav-slow-noisy (19 to 216 of 250 episodes,
 return -97.1 to -154.7). This probe looks at the candidates themselves: on the same models (the tables' quick IDQL
 runs, trained again by that script and checked against the table's run), it samples ``n_action_samples``
-candidates at the start state and at ``--n-states`` random states before the wall, and compares the speed
+candidates at the start state and at ``N_STATES`` random states before the wall, and compares the speed
 (``||a||``) and the lateral step (``|a_y|``, towards a slit) of all candidates with those of the densest half.
 
 A k-nearest-neighbour density ranks the most concentrated part of the policy's distribution first. nav-slow-noisy's
@@ -33,8 +33,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from navigation_opt_failures import DENSITY_KEEP_FRACTION, SEEDS, trained_model
 from navigation_tables import NAVIGATION_RESULTS, format_interval, interval_cell, short_name
 from results_io import run_metadata, write_report
-from sb3_coql.common.policies import kept_count
-from sb3_coql.common.selection import densest_candidates
 from sb3_coql.envs.navigation import START_POSITION
 
 DATASETS = ("navigation/opt-v2", "navigation/slow-noisy-v1")
@@ -46,24 +44,27 @@ OUTPUT = NAVIGATION_RESULTS / "density_filter"
 QUANTITIES = ("speed", "lateral step")
 
 
-def probe_states(n_states: int) -> dict[str, np.ndarray]:
+def probe_states() -> dict[str, np.ndarray]:
+    """``N_STATES`` observations per name: the start repeated (so that its means are over as many candidates as the
+    random states'), and the random states before the wall."""
     rng = np.random.default_rng(STATE_SEED)
-    states = np.stack([rng.uniform(*STATE_X, n_states), rng.uniform(*STATE_Y, n_states)], axis=1)
-    return {"start": np.asarray([START_POSITION], dtype=np.float32), "before the wall": states.astype(np.float32)}
+    states = np.stack([rng.uniform(*STATE_X, N_STATES), rng.uniform(*STATE_Y, N_STATES)], axis=1)
+    start = np.repeat(np.asarray([START_POSITION]), N_STATES, axis=0)
+    return {"start": start.astype(np.float32), "before the wall": states.astype(np.float32)}
 
 
 def candidate_statistics(model, states: np.ndarray, seed: int) -> dict[str, float]:
-    """Mean speed and lateral step of all candidates and of the densest half, over ``states`` (the start state is
-    repeated so that its means are over as many candidates as the random states')."""
+    """Mean speed and lateral step of all candidates and of those the policy's own density filter keeps
+    (``keep_densest`` at ``DENSITY_KEEP_FRACTION``), over ``states``."""
     policy = model.policy
+    policy.density_keep_fraction = DENSITY_KEEP_FRACTION  # a loaded copy, never saved
     generator = th.Generator().manual_seed(seed)
-    observations = np.repeat(states, max(1, N_STATES // len(states)), axis=0)
     with th.no_grad():
-        features = policy.observation_features(th.as_tensor(observations, device=policy.device))
+        features = policy.observation_features(th.as_tensor(states, device=policy.device))
         candidates = policy.sample_candidates(features, generator)
-    kept = densest_candidates(candidates, kept_count(DENSITY_KEEP_FRACTION, candidates.shape[1]))
+    kept = policy.keep_densest(candidates)
     median_speed = candidates.norm(dim=-1).median(dim=1, keepdim=True).values
-    statistics = {"n_candidates": candidates.shape[1], "n_observations": len(observations)}
+    statistics = {"n_candidates": candidates.shape[1], "n_observations": len(states)}
     for name, actions in (("all", candidates), ("densest half", kept)):
         statistics[f"speed, {name}"] = float(actions.norm(dim=-1).mean())
         statistics[f"lateral step, {name}"] = float(actions[..., 1].abs().mean())
@@ -111,7 +112,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     for dataset in [] if args.report_only else args.datasets:
         for seed in args.seeds:
             model, reproduced = trained_model("single", "IDQL", seed, Path(args.model_dir), dataset)
-            for states_name, states in probe_states(N_STATES).items():
+            for states_name, states in probe_states().items():
                 row = {"dataset": dataset, "seed": seed, "states": states_name, "reproduced": reproduced,
                        **candidate_statistics(model, states, seed)}
                 print(row, flush=True)

@@ -969,6 +969,7 @@ def decays_actor_lr(run: dict[str, Any]) -> bool:
 
 
 def decaying_runs(runs: Sequence[dict], variant: Variant) -> list[dict]:
+    """The runs of ``variant`` whose actor's learning rate decayed."""
     return [run for run in runs if run["variant"] == variant.key and run["chunk_size"] == variant.chunk_size
             and decays_actor_lr(run)]
 
@@ -986,8 +987,7 @@ def decay_text(runs: Sequence[dict], variants: Sequence[Variant]) -> str:
 def decay_caveat(runs: Sequence[dict], variants: Sequence[Variant], window: dict[str, Any]) -> str:
     """Why a flat last fifth does not show convergence for a row whose actor's learning rate decays to 0 at the end
     of its run: the compared steps are trained at a small share of the rate, whatever a longer run would gain."""
-    decaying = {v.label: decaying_runs(runs, v) for v in variants}
-    decaying = {label: found for label, found in decaying.items() if found}
+    decaying = {v.label: found for v in variants if (found := decaying_runs(runs, v))}
     if not decaying:
         return ""
     first_step = window["before_steps"][0]
