@@ -116,6 +116,9 @@ CELL_REPS = 5000
 # least a material change (one episode in 20 of success, 5 of return: about one extra step per episode).
 LATE_WINDOW = 0.2
 MATERIAL_CHANGE = {"success_rate": 0.05, "mean_return": 5.0}
+# Verdict words (up, down, level) for a curve's last fifth and for a longer budget against a shorter one.
+CURVE_VERDICTS = ("rising", "falling", "flat")
+BUDGET_VERDICTS = ("higher", "lower", "level")
 CURVE_REPS = 2000
 IMPROVEMENT_REPS = 2000
 
@@ -1074,6 +1077,23 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             "",
             *late_change_table(cells, variants, datasets, "success_rate"),
         ]
+    if report["budget_gain"]:
+        gain = report["budget_gain"]
+        lines += [
+            "",
+            f"**Has the {gain['shorter_budget']} budget converged?** Final stochastic evaluation at "
+            f"{gain['shorter_steps']} steps (the {gain['shorter_budget']} budget's runs of the same seeds) → at "
+            f"{budget['steps']}, and the change per seed, mean over seeds [{CONFIDENCE:.0%} interval] (seeds): "
+            "\"higher\" or \"lower\" where the interval excludes 0 and the change is material (as above), else "
+            "\"level\". A cell that is level had converged at the shorter budget; unlike the last fifth, this holds "
+            "for the rows whose learning rate decays with the budget (each budget runs its own schedule to 0).",
+            "",
+            *budget_gain_table(gain["cells"], variants, datasets, "success_rate"),
+            "",
+            "Return, the same comparison:",
+            "",
+            *budget_gain_table(gain["cells"], variants, datasets, "mean_return"),
+        ]
     if report["table"] == "eta-sweep":
         lines += [
             "",
@@ -1156,16 +1176,96 @@ def late_change(runs: Sequence[dict], metric: str) -> dict[str, Any] | None:
     if not last.any() or not before.any():
         return None
     mean, lower, upper = interval_estimate(values[:, last].mean(axis=1) - values[:, before].mean(axis=1))
-    # One seed has no interval, so no verdict: a single curve's wiggle is not a trend.
-    verdict = "flat" if lower is not None else "one seed, no verdict"
-    if lower is not None and lower > 0 and mean >= MATERIAL_CHANGE[metric]:
-        verdict = "rising"
-    elif upper is not None and upper < 0 and mean <= -MATERIAL_CHANGE[metric]:
-        verdict = "falling"
     return {
-        "mean": mean, "lower": lower, "upper": upper, "n": len(values), "verdict": verdict,
+        "mean": mean, "lower": lower, "upper": upper, "n": len(values),
+        "verdict": change_verdict(mean, lower, upper, metric),
         "last_steps": steps[last].tolist(), "before_steps": steps[before].tolist(),
     }
+
+
+def change_verdict(
+    mean: float, lower: float | None, upper: float | None, metric: str, words: tuple[str, str, str] = CURVE_VERDICTS
+) -> str:
+    """``words`` (up, down, level): up or down where the interval excludes 0 and the change is material
+    (``MATERIAL_CHANGE``), else level; no verdict from one seed, whose wiggle is not a trend."""
+    up, down, level = words
+    if lower is None or upper is None:
+        return "one seed, no verdict"
+    if lower > 0 and mean >= MATERIAL_CHANGE[metric]:
+        return up
+    if upper < 0 and mean <= -MATERIAL_CHANGE[metric]:
+        return down
+    return level
+
+
+def shorter_budget_runs(
+    runs_dir: Path, variants: Sequence[Variant], datasets: Sequence[str], budget: Budget, shorter: Budget
+) -> list[dict]:
+    """The runs in ``runs_dir`` that trained the cells and seeds of ``budget`` for the ``shorter`` budget (the same
+    spec but the budget), to measure what the longer budget changed."""
+    found = []
+    for variant in variants:
+        for dataset in datasets:
+            for seed in budget.seeds:
+                path = runs_dir / run_name(variant, dataset, seed, shorter.name)
+                if path.exists():
+                    run = json.loads(path.read_text())
+                    if run["spec"] == run_spec(variant, dataset, seed, shorter):
+                        found.append(run)
+    return found
+
+
+def budget_gain(
+    runs: Sequence[dict], shorter_runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]
+) -> dict[str, dict[str, Any]]:
+    """
+    Per cell and metric, over the seeds run at both budgets: the final stochastic score at the shorter budget, at
+    this one, and their difference per seed as the mean over seeds with its interval and a verdict ("higher",
+    "lower" or "level", as ``change_verdict``). The test of convergence that a curve's last fifth cannot give when
+    the learning rate decays to 0 at the end of every budget; None for a cell without such seeds.
+    """
+    gains: dict[str, dict[str, Any]] = {}
+    for variant in variants:
+        gains[variant.label] = {}
+        for dataset in datasets:
+            shorter = {run["seed"]: run for run in cell_runs(shorter_runs, variant, dataset)}
+            pairs = [(shorter[run["seed"]], run) for run in cell_runs(runs, variant, dataset) if run["seed"] in shorter]
+            if not pairs:
+                gains[variant.label][dataset] = None
+                continue
+            cell: dict[str, Any] = {"seeds": [run["seed"] for _, run in pairs]}
+            for metric in METRICS:
+                before = [short["final"]["stochastic"][metric] for short, _ in pairs]
+                after = [long["final"]["stochastic"][metric] for _, long in pairs]
+                mean, lower, upper = interval_estimate(np.subtract(after, before))
+                cell[metric] = {
+                    "shorter": float(np.mean(before)), "longer": float(np.mean(after)),
+                    "mean": mean, "lower": lower, "upper": upper, "n": len(pairs),
+                    "verdict": change_verdict(mean, lower, upper, metric, BUDGET_VERDICTS),
+                }
+            gains[variant.label][dataset] = cell
+    return gains
+
+
+def budget_gain_table(gains: dict, variants: Sequence[Variant], datasets: Sequence[str], metric: str) -> list[str]:
+    """A row per configuration: shorter -> longer budget, the change per seed [interval] (seeds) and its verdict."""
+    fmt = METRICS[metric][1]
+    lines = ["| | " + " | ".join(short_name(dataset) for dataset in datasets) + " |"]
+    lines.append("|---" * (len(datasets) + 1) + "|")
+    for variant in variants:
+        row_cells = []
+        for dataset in datasets:
+            cell = gains[variant.label][dataset]
+            if cell is None:
+                row_cells.append(MISSING)
+                continue
+            change = cell[metric]
+            row_cells.append(
+                f"{format(change['shorter'], fmt)} → {format(change['longer'], fmt)}: "
+                f"{format_interval(change, '+' + fmt, change['n'])} {change['verdict']}"
+            )
+        lines.append(f"| {variant.label} | " + " | ".join(row_cells) + " |")
+    return lines
 
 
 def late_change_table(cells: dict, variants: Sequence[Variant], datasets: Sequence[str], metric: str) -> list[str]:
@@ -1261,8 +1361,10 @@ def write_outputs(
     output: Path,
     figure: Path,
     extra: dict[str, Any],
+    shorter_runs: Sequence[dict] = (),
 ) -> dict[str, Any]:
-    """The JSON report, its Markdown tables and the figure, from the finished runs of this table and budget."""
+    """The JSON report, its Markdown tables and the figure, from the finished runs of this table and budget
+    (against ``shorter_runs``, the same cells at a shorter budget, where there are some: ``budget_gain``)."""
     wanted = {(v.key, v.chunk_size, v.n_action_steps, d, s) for v in variants for d in datasets for s in budget.seeds}
     runs = [
         run for run in runs
@@ -1283,6 +1385,10 @@ def write_outputs(
         "demonstrations": demos,
         "cells": summarize(runs, variants, datasets),
         "comparison": compare(runs, variants, datasets),
+        "budget_gain": {
+            "shorter_budget": shorter_runs[0]["budget"], "shorter_steps": shorter_runs[0]["steps"],
+            "cells": budget_gain(runs, shorter_runs, variants, datasets),
+        } if shorter_runs else None,
         "runs": sorted(run["name"] for run in runs),
     }
     write_report(report, output, markdown(report, runs, variants, figure))
@@ -1407,7 +1513,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         "wall_seconds_this_invocation": round(wall, 1),
         "failures": failures,
     }
-    write_outputs(args.table, finished + trained, variants, datasets, report_budget, output, figure, extra)
+    # A longer budget is read against the quick one's runs of the same cells: did the extra steps change them?
+    shorter = [] if budget.name == QUICK.name else shorter_budget_runs(runs_dir, variants, datasets, report_budget,
+                                                                       QUICK)
+    write_outputs(args.table, finished + trained, variants, datasets, report_budget, output, figure, extra, shorter)
     if failures:
         sys.exit(f"{len(failures)} runs failed (the others are saved; run the same command again to retry them):\n"
                  + "\n".join(failures))

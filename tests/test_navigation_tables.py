@@ -215,6 +215,55 @@ def test_a_flat_verdict_is_qualified_for_the_rows_whose_learning_rate_decays_to_
     assert tables.decay_caveat(runs[1:], [idql, diffusion_ql], {"before_steps": [14, 16]}) == ""
 
 
+def test_a_longer_budget_is_read_against_the_shorter_budgets_runs_of_the_same_seeds(tmp_path):
+    variants = {variant.label: variant for variant in tables.table_variants("single")}
+    idql, coql = variants["IDQL"], variants["CoQL"]
+    shorter = dataclasses.replace(BUDGET, name="quick", steps=10)
+    for seed, success in enumerate([0.2, 0.3, 0.25]):
+        write_run(tmp_path, finished_run(idql, seed, success, -100.0, budget=shorter))
+    # A shorter run trained with other settings is not the same cell: left out.
+    other = finished_run(coql, 0, 0.5, -80.0, budget=shorter)
+    other["spec"] = {**other["spec"], "arguments": {"alpha": 3.0}}
+    write_run(tmp_path, other)
+    budget = dataclasses.replace(BUDGET, seeds=(0, 1, 2, 3))
+    found = tables.shorter_budget_runs(tmp_path, [idql, coql], [DATASET], budget, shorter)
+    assert sorted((run["variant"], run["seed"]) for run in found) == [(idql.key, seed) for seed in range(3)]
+
+    longer = [finished_run(idql, seed, success, -40.0) for seed, success in enumerate([0.9, 0.8, 1.0, 0.95])]
+    longer.append(finished_run(coql, 0, 0.5, -80.0))
+    gains = tables.budget_gain(longer, found, [idql, coql], [DATASET])
+    cell = gains["IDQL"][DATASET]
+    # Seed 3 has no shorter run: the change is over the seeds run at both budgets.
+    assert cell["seeds"] == [0, 1, 2]
+    success = cell["success_rate"]
+    assert success["shorter"] == pytest.approx(0.25) and success["longer"] == pytest.approx(0.9)
+    assert success["mean"] == pytest.approx(0.65) and success["lower"] > 0 and success["verdict"] == "higher"
+    assert cell["mean_return"]["mean"] == pytest.approx(60.0) and cell["mean_return"]["verdict"] == "higher"
+    assert gains["CoQL"][DATASET] is None
+    same = [finished_run(idql, seed, 0.5 + 0.1 * seed, -50.0) for seed in range(3)]
+    same_before = [finished_run(idql, seed, 0.5 + 0.1 * seed, -50.0, budget=shorter) for seed in range(3)]
+
+    def success_verdict(runs, shorter_runs):
+        return tables.budget_gain(runs, shorter_runs, [idql], [DATASET])["IDQL"][DATASET]["success_rate"]["verdict"]
+
+    assert success_verdict(same, same_before) == "level"
+    assert success_verdict([finished_run(idql, seed, 0.1, -50.0) for seed in range(3)], found) == "lower"
+
+    lines = tables.budget_gain_table(gains, [idql, coql], [DATASET], "success_rate")
+    assert lines[2].startswith("| IDQL | 0.25 → 0.90: +0.65 [+") and lines[2].endswith("] (3) higher |")
+    assert lines[3] == f"| CoQL | {tables.MISSING} |"
+    output, figure = tmp_path / "single", tmp_path / "figure.png"
+    extra = {"workers": 1, "runs_trained_this_invocation": 0, "wall_seconds_this_invocation": 0.0, "failures": []}
+    report = tables.write_outputs("single", longer, [idql, coql], [DATASET], budget, output, figure, extra, found)
+    assert report["budget_gain"]["shorter_steps"] == 10 and report["budget_gain"]["cells"]["IDQL"] == gains["IDQL"]
+    text = output.with_suffix(".md").read_text()
+    assert "**Has the quick budget converged?** Final stochastic evaluation at 10 steps" in text
+    assert lines[2] in text
+    without = tables.write_outputs("single", longer, [idql], [DATASET], budget, output, figure, extra)
+    assert without["budget_gain"] is None
+    assert "Has the quick budget converged" not in output.with_suffix(".md").read_text()
+
+
 def test_the_successful_episodes_return_leaves_the_failures_out():
     assert tables.success_return([-26.0, -26.0, -100.0], [True, True, False]) == -26.0
     assert tables.success_return([-100.0, -120.0], [False, False]) is None
