@@ -9,9 +9,9 @@ from stable_baselines3.common.callbacks import EvalCallback
 
 class CurveCallback(EvalCallback):
     """
-    SB3's ``EvalCallback`` with the paper's stochastic energy-based selection (``deterministic=False``), timing its
-    evaluations so that training time can leave them out. ``EvalCallback`` reads success from ``info["is_success"]``
-    and keeps its results only with a ``log_path`` (its ``evaluations.npz`` goes there).
+    SB3's ``EvalCallback`` with the paper's stochastic energy-based selection (``deterministic=False``) unless told
+    otherwise, timing its evaluations so that training time can leave them out. ``EvalCallback`` reads success from
+    ``info["is_success"]`` and keeps its results only with a ``log_path`` (its ``evaluations.npz`` goes there).
 
     :param eval_env: the evaluation env (seeded once by the caller)
     :param n_eval_episodes: episodes per evaluation
@@ -19,6 +19,7 @@ class CurveCallback(EvalCallback):
     :param log_path: folder of ``evaluations.npz``
     :param evaluate_at_start: evaluate once before the first step too (the starting point of a fine-tuning curve)
     :param on_evaluation: called after every evaluation (a diagnosis's extra measurement on ``self.model``)
+    :param deterministic: evaluate with ``predict(deterministic=True)``, for a method whose authors do (IQL's mean)
     """
 
     def __init__(
@@ -29,10 +30,11 @@ class CurveCallback(EvalCallback):
         log_path: str,
         evaluate_at_start: bool = False,
         on_evaluation: Callable[[], None] | None = None,
+        deterministic: bool = False,
     ):
         super().__init__(
             eval_env, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=log_path,
-            deterministic=False, verbose=0, warn=False,
+            deterministic=deterministic, verbose=0, warn=False,
         )
         self.evaluate_at_start = evaluate_at_start
         self.on_evaluation = on_evaluation

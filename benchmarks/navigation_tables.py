@@ -25,17 +25,18 @@ Protocol, the same for every run (one function, :func:`train_and_evaluate`, trai
 
 - hyperparameters from ``sb3_coql/zoo/configs/<algo>.yml`` (``load_hyperparameters``, the dataset's env's entry);
   the actor's cosine learning-rate decay (IQL, IDQL, DiffusionBC) spans the run's budget, whatever it is;
-- SB3's ``EvalCallback`` (``deterministic=False``) evaluates every ``eval_freq`` gradient steps on a
+- SB3's ``EvalCallback`` evaluates every ``eval_freq`` gradient steps with each method's protocol on a
   ``Monitor``-wrapped env seeded once at ``seed + 1000``, reading success from ``info["is_success"]``: the curve;
-- selection is the paper's stochastic energy-based one (``deterministic=False``: a softmax over Q of the N
+- the protocol is the paper's stochastic energy-based selection (``deterministic=False``: a softmax over Q of the N
   candidates, Section 4.4); IDQL with ``selection="softmax"``, as the CoQL paper describes its IDQL baseline; the
   other settings (temperature, standardisation, N) are each algorithm's defaults, recorded in every run;
-  DiffusionBC samples once (nothing to select), IQL samples its Gaussian;
-- at the end, ``n_final_episodes`` episodes with the stochastic selection (the tables' first, protocol, numbers)
-  and as many with the arg-max over Q (``deterministic=True``; IQL: its Gaussian's mean; DiffusionBC: the densest
-  of ``n_action_samples`` samples, its mode as they estimate it; runs recorded before that rule drew one sample);
-  the best evaluation of the curve by mean return is stored too ("online model selection": it picks the
-  checkpoint with the evaluation episodes themselves, so it is optimistic);
+  DiffusionBC samples once (nothing to select); IQL acts with its Gaussian's mean (``deterministic=True``), as IQL's
+  own evaluation does (``temperature=0.0``; runs recorded before 2026-12-24 sampled it, ``Variant.deterministic``);
+- at the end, ``n_final_episodes`` episodes with the protocol (the tables' first numbers) and as many with the
+  other selection, for comparison: the arg-max over Q (``deterministic=True``; DiffusionBC: the densest of
+  ``n_action_samples`` samples, its mode as they estimate it; runs recorded before that rule drew one sample), for
+  IQL a sample of its Gaussian; the best evaluation of the curve by mean return is stored too ("online model
+  selection": it picks the checkpoint with the evaluation episodes themselves, so it is optimistic);
 - a cell is the mean over seeds with a 95% stratified-bootstrap confidence interval (``rliable``); CoQL and IDQL are
   compared per dataset with both intervals and rliable's probability of improvement P(CoQL > IDQL).
 
@@ -135,6 +136,9 @@ class Variant:
     :param n_action_steps: k, actions executed before replanning
     :param top_fraction: train on this share of the dataset's best episodes by return
         (``sb3_coql.datasets.top_episodes``; filtered BC); None: every episode
+    :param deterministic: its authors evaluate with ``predict(deterministic=True)`` (IQL: its Gaussian's mean), so
+        its curve and its protocol column do, and ``deterministic=False`` is its comparison column; False: the
+        paper's stochastic energy-based selection is the protocol, the arg-max the comparison
     """
 
     label: str
@@ -143,6 +147,7 @@ class Variant:
     chunk_size: int = 1
     n_action_steps: int = 1
     top_fraction: float | None = None
+    deterministic: bool = False
 
     @property
     def key(self) -> str:
@@ -170,7 +175,7 @@ class Budget:
     :param steps: gradient steps per run
     :param eval_freq: gradient steps between the curve's evaluations
     :param n_eval_episodes: episodes per evaluation of the curve
-    :param n_final_episodes: episodes of each final evaluation (stochastic and arg-max)
+    :param n_final_episodes: episodes of each final evaluation (the protocol and the comparison)
     :param seeds: the seeds of every cell
     """
 
@@ -218,7 +223,8 @@ SINGLE = (
     Variant("EDP", "edp"),
     IDQL,
     Variant("DiffusionBC", "diffusion_bc"),
-    Variant("IQL", "iql"),
+    # IQL's own evaluation acts with its Gaussian's mean (implicit_q_learning, evaluation.py:14: temperature=0.0).
+    Variant("IQL", "iql", deterministic=True),
     *FILTERED_BC,
 )
 # The Q-gradient methods, whose Q-loss weight the eta sweep varies.
@@ -325,11 +331,13 @@ def missing_runs(
 
 def run_spec(variant: Variant, dataset: str, seed: int, budget: Budget) -> dict[str, Any]:
     """Everything that makes two runs the same run (a finished run is reused only if its spec is this one)."""
-    # The episode filter only where there is one, so the specs of the unfiltered runs are unchanged.
+    # The episode filter and the deterministic protocol only where they are, so the other runs' specs are unchanged.
     selection = {} if variant.top_fraction is None else {"top_fraction": variant.top_fraction}
+    protocol = {"deterministic": True} if variant.deterministic else {}
     return {
         "algo": variant.algo,
         **selection,
+        **protocol,
         "arguments": variant.arguments,
         "chunk_size": variant.chunk_size,
         "n_action_steps": variant.n_action_steps,
@@ -387,8 +395,9 @@ def recorded_arguments(arguments: dict[str, Any]) -> dict[str, Any]:
 
 
 def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
-    """One run, the same for every table: train one configuration on one dataset with its curve, evaluate it with
-    the stochastic and the arg-max selection, write its JSON to ``job["path"]`` and return it."""
+    """One run, the same for every table: train one configuration on one dataset with its curve (its protocol),
+    evaluate it with the stochastic and the deterministic selection, write its JSON to ``job["path"]`` and return
+    it."""
     import gymnasium as gym
     import torch as th
     from stable_baselines3.common.monitor import Monitor
@@ -420,6 +429,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         callback = CurveCallback(
             eval_env, spec["n_eval_episodes"], spec["eval_freq"], os.path.join(log_dir, "evaluations"),
             on_evaluation=None if probe is None else lambda: probe(model),
+            deterministic=spec.get("deterministic", False),
         )
         start = time.perf_counter()
         model.learn(steps, callback=callback)
@@ -446,7 +456,7 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
     final_seconds = time.perf_counter() - start
     policy = model.policy
     # Only a policy with a critic selects among candidates; DiffusionBC samples once, and for its arg-max takes the
-    # densest of N samples; IQL samples its Gaussian.
+    # densest of N samples; IQL acts with its Gaussian's mean or a sample of it.
     if isinstance(policy, DiffusionPolicy) and not policy.use_critic:
         selection = {"arg-max": DENSEST_RULE, "n_action_samples": policy.n_action_samples}
     else:
@@ -471,6 +481,8 @@ def train_and_evaluate(job: dict[str, Any]) -> dict[str, Any]:
         "wall_seconds": round(time.perf_counter() - wall_start, 1),
         "curve": curve,
         "final": final,
+        # Which final evaluation is the method's own protocol (the curve's selection); the other is its comparison.
+        "protocol": "argmax" if spec.get("deterministic", False) else "stochastic",
         "best_during_training": best_evaluation(curve),
         "demonstrations": demonstration_summary(data),
         **({} if training_data is data else {"trained_on": demonstration_summary(training_data)}),
@@ -742,22 +754,36 @@ def probability_of_improvement(
 
 # ----------------------------------------------------------------------------------------------- report
 
-# (key, title, how a run's value is read)
+def protocol_final(run: dict[str, Any]) -> dict[str, Any]:
+    """A run's final evaluation under its method's own protocol (runs recorded before 2026-12-24 name none: the
+    stochastic selection, every table's protocol then)."""
+    return run["final"][run.get("protocol", "stochastic")]
+
+
+def comparison_final(run: dict[str, Any]) -> dict[str, Any]:
+    """A run's other final evaluation: arg-max where the protocol is stochastic, a sample where it is the mean."""
+    return run["final"]["stochastic" if run.get("protocol", "stochastic") == "argmax" else "argmax"]
+
+
+# (key, title, how a run's value is read); the titles start as they did when every protocol was stochastic, so the
+# README's markers find them.
 PROTOCOLS = {
-    "stochastic": (
-        "stochastic energy-based selection (the paper's protocol)", lambda run, m: run["final"]["stochastic"][m]
+    "protocol": (
+        "stochastic energy-based selection, the paper's protocol (IQL: its Gaussian's mean, IQL's own protocol)",
+        lambda run, m: protocol_final(run)[m],
     ),
-    "argmax": (
-        "arg-max (deterministic=True: over Q; DiffusionBC: its densest sample), for comparison",
-        lambda run, m: run["final"]["argmax"][m],
+    "comparison": (
+        "arg-max (deterministic=True: over Q; DiffusionBC: its densest sample; IQL: a sample of its Gaussian), "
+        "for comparison",
+        lambda run, m: comparison_final(run)[m],
     ),
     "best": (
-        "best evaluation during training (online model selection: optimistic), stochastic selection",
+        "best evaluation during training (online model selection: optimistic), each method's protocol",
         lambda run, m: (run["best_during_training"] or {}).get(m),
     ),
 }
 METRICS = {"success_rate": ("success rate", ".2f"), "mean_return": ("return", ".1f")}
-# The final stochastic evaluation's return over its successful episodes only.
+# The final evaluation's (the protocol's) return over its successful episodes only.
 SUCCESS_RETURN = "success_mean_return"
 
 
@@ -794,8 +820,8 @@ def summarize(runs: Sequence[dict], variants: Sequence[Variant], datasets: Seque
                 for metric in METRICS:
                     # A run whose budget held no evaluation before its end has no best during training.
                     cell[f"{protocol}_{metric}"] = interval_cell(read(run, metric) for run in found)
-            finals = (run["final"]["stochastic"] for run in found)
-            cell[f"stochastic_{SUCCESS_RETURN}"] = interval_cell(
+            finals = (protocol_final(run) for run in found)
+            cell[f"protocol_{SUCCESS_RETURN}"] = interval_cell(
                 success_return(final["returns"], final["successes"]) for final in finals
             )
             for metric in METRICS:
@@ -877,7 +903,7 @@ def comparison_pairs(variants: Sequence[Variant]) -> list[tuple[Variant, Variant
 
 
 def compare(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]) -> list[dict[str, Any]]:
-    """Each pair of ``comparison_pairs`` per dataset: both intervals and P(first > second), stochastic selection."""
+    """Each pair of ``comparison_pairs`` per dataset: both intervals and P(first > second), each one's protocol."""
     rows = []
     for first, second in comparison_pairs(variants):
         for dataset in datasets:
@@ -890,8 +916,8 @@ def compare(runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequenc
                 if not first_runs or not second_runs:
                     row[metric] = None
                     continue
-                x = [run["final"]["stochastic"][metric] for run in first_runs]
-                y = [run["final"]["stochastic"][metric] for run in second_runs]
+                x = [protocol_final(run)[metric] for run in first_runs]
+                y = [protocol_final(run)[metric] for run in second_runs]
                 keys = ("mean", "lower", "upper")
                 row[metric] = {
                     "first": dict(zip(keys, interval_estimate(x), strict=True)),
@@ -1036,7 +1062,8 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
         "",
         "Selection at evaluation (as each run recorded its policy's settings; `deterministic=False` samples from the "
         "softmax over the candidates' Q, `deterministic=True` takes the arg-max; DiffusionBC draws one sample, "
-        "arg-max: the densest of its N samples; IQL samples its Gaussian, arg-max: its mean):",
+        "arg-max: the densest of its N samples; IQL acts with its Gaussian's mean, its own protocol, and for "
+        "comparison samples it):",
         "",
         *selection_lines(runs, variants),
     ]
@@ -1047,16 +1074,16 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             lines += metric_table(cells, demos, variants, datasets, protocol, metric)
     lines += [
         "",
-        "**Return of the successful episodes, final, stochastic selection** (per seed, the mean return of the "
+        "**Return of the successful episodes, final, each method's protocol** (per seed, the mean return of the "
         "episodes that reached the goal; the mean over the seeds that had one): how fast a method gets there, apart "
         "from how often",
         "",
-        *metric_table(cells, demos, variants, datasets, "stochastic", SUCCESS_RETURN),
+        *metric_table(cells, demos, variants, datasets, "protocol", SUCCESS_RETURN),
     ]
     if report["comparison"]:
         lines += [
             "",
-            "**Pairs compared per dataset** (final, stochastic selection; P(A > B): rliable's probability "
+            "**Pairs compared per dataset** (final, each method's protocol; P(A > B): rliable's probability "
             "of improvement, the chance that a seed of A scores above a seed of B, ties half, 0.5 = no difference, "
             f"with its {CONFIDENCE:.0%} bootstrap interval)",
             "",
@@ -1081,7 +1108,7 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
         gain = report["budget_gain"]
         lines += [
             "",
-            f"**Has the {gain['shorter_budget']} budget converged?** Final stochastic evaluation at "
+            f"**Has the {gain['shorter_budget']} budget converged?** Final evaluation (each method's protocol) at "
             f"{gain['shorter_steps']} steps (the {gain['shorter_budget']} budget's runs of the same seeds) → at "
             f"{budget['steps']}, and the change per seed, mean over seeds [{CONFIDENCE:.0%} interval] (seeds): "
             "\"higher\" or \"lower\" where the interval excludes 0 and the change is material (as above), else "
@@ -1114,7 +1141,7 @@ def eta_choices(cells: dict, variants: Sequence[Variant], datasets: Sequence[str
 
     def score(variant: Variant, dataset: str) -> tuple[float, float] | None:
         cell = cells[variant.label][dataset]
-        success, mean_return = cell["stochastic_success_rate"], cell["stochastic_mean_return"]
+        success, mean_return = cell["protocol_success_rate"], cell["protocol_mean_return"]
         return None if success is None else (success["mean"], mean_return["mean"])
 
     choices = []
@@ -1219,7 +1246,7 @@ def budget_gain(
     runs: Sequence[dict], shorter_runs: Sequence[dict], variants: Sequence[Variant], datasets: Sequence[str]
 ) -> dict[str, dict[str, Any]]:
     """
-    Per cell and metric, over the seeds run at both budgets: the final stochastic score at the shorter budget, at
+    Per cell and metric, over the seeds run at both budgets: the final score (protocol) at the shorter budget, at
     this one, and their difference per seed as the mean over seeds with its interval and a verdict ("higher",
     "lower" or "level", as ``change_verdict``). The test of convergence that a curve's last fifth cannot give when
     the learning rate decays to 0 at the end of every budget; None for a cell without such seeds.
@@ -1235,8 +1262,8 @@ def budget_gain(
                 continue
             cell: dict[str, Any] = {"seeds": [run["seed"] for _, run in pairs]}
             for metric in METRICS:
-                before = [short["final"]["stochastic"][metric] for short, _ in pairs]
-                after = [long["final"]["stochastic"][metric] for _, long in pairs]
+                before = [protocol_final(short)[metric] for short, _ in pairs]
+                after = [protocol_final(long)[metric] for _, long in pairs]
                 mean, lower, upper = interval_estimate(np.subtract(after, before))
                 cell[metric] = {
                     "shorter": float(np.mean(before)), "longer": float(np.mean(after)),
@@ -1397,7 +1424,7 @@ def write_outputs(
         finished_seeds = sorted({run["seed"] for run in runs})
         title = (
             f"Navigation, {table} table: {budget.name} budget, seeds {finished_seeds} (each line's count in its "
-            f"legend), stochastic selection; mean over seeds and {CONFIDENCE:.0%} bootstrap band"
+            f"legend), each method's protocol; mean over seeds and {CONFIDENCE:.0%} bootstrap band"
         )
         plot_curves(runs, variants, datasets, demos, figure, title)
         print(f"figure: {figure}", flush=True)

@@ -257,7 +257,7 @@ def test_a_longer_budget_is_read_against_the_shorter_budgets_runs_of_the_same_se
     report = tables.write_outputs("single", longer, [idql, coql], [DATASET], budget, output, figure, extra, found)
     assert report["budget_gain"]["shorter_steps"] == 10 and report["budget_gain"]["cells"]["IDQL"] == gains["IDQL"]
     text = output.with_suffix(".md").read_text()
-    assert "**Has the quick budget converged?** Final stochastic evaluation at 10 steps" in text
+    assert "**Has the quick budget converged?** Final evaluation (each method's protocol) at 10 steps" in text
     assert lines[2] in text
     without = tables.write_outputs("single", longer, [idql], [DATASET], budget, output, figure, extra)
     assert without["budget_gain"] is None
@@ -298,7 +298,7 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     # The report covers the table's five seeds besides the two asked for (three of them with no runs here).
     n_seeds = len(tables.SEEDS)
     assert report["runs_finished"] == f"4 of {n_seeds * len(variants)}" and report["runs_trained_this_invocation"] == 0
-    assert report["cells"]["CoQL"][DATASET]["argmax_mean_return"]["mean"] == pytest.approx(-150.0)
+    assert report["cells"]["CoQL"][DATASET]["comparison_mean_return"]["mean"] == pytest.approx(-150.0)
     # Two evaluations (10, 20): the last fifth of the budget holds one, the fifth before none, so no verdict.
     assert report["cells"]["CoQL"][DATASET]["late_change_success_rate"] is None
     assert figure.stat().st_size > 0
@@ -428,6 +428,42 @@ def test_a_diagnosis_that_keeps_its_model_trains_the_tables_run_exactly(tmp_path
     assert kept["final"] == plain["final"] and kept["curve"]["mean_return"] == plain["curve"]["mean_return"]
     model = DiffusionBC.load(model_path, device="cpu")
     assert (model.chunk_size, model.n_action_steps) == (4, 2)
+
+
+def test_iql_is_evaluated_and_reported_by_its_own_protocol_its_gaussians_mean(tmp_path, monkeypatch):
+    # IQL's evaluation acts with temperature 0.0 (its mean): its curve and its protocol column must too, and a sample
+    # of its Gaussian is its comparison column; every other row keeps the paper's stochastic selection.
+    variants = {variant.label: variant for variant in tables.table_variants("single")}
+    iql, idql = variants["IQL"], variants["IDQL"]
+    spec = tables.run_spec(iql, "navigation/opt-v2", 0, BUDGET)
+    assert spec["deterministic"] is True and "deterministic" not in tables.run_spec(idql, DATASET, 0, BUDGET)
+    curve_selection = []
+
+    class RecordingCurveCallback(tables.CurveCallback):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            curve_selection.append(self.deterministic)
+
+    monkeypatch.setattr(tables, "CurveCallback", RecordingCurveCallback)
+    job = {"spec": spec, "label": "IQL", "key": iql.key, "budget": BUDGET.name, "device": "cpu"}
+    run = tables.train_and_evaluate({**job, "path": str(tmp_path / "iql.json")})
+    assert curve_selection == [True] and run["protocol"] == "argmax"
+    assert run["final"]["argmax"]["deterministic"] and not run["final"]["stochastic"]["deterministic"]
+    assert tables.protocol_final(run) is run["final"]["argmax"]
+    assert tables.comparison_final(run) is run["final"]["stochastic"]
+
+    # Read back in a report: the protocol column holds the mean's score, the comparison column the sample's.
+    mean_run = finished_run(iql, 0, 0.4, -90.0)
+    mean_run["protocol"] = "argmax"
+    mean_run["final"]["argmax"] = {"success_rate": 1.0, "mean_return": -30.0, "returns": [-30.0] * 10,
+                                   "successes": [True] * 10}
+    older = finished_run(idql, 0, 0.8, -40.0)
+    assert "protocol" not in older and tables.protocol_final(older) is older["final"]["stochastic"]
+    cells = tables.summarize([mean_run, older], [iql, idql], [DATASET])
+    assert cells["IQL"][DATASET]["protocol_success_rate"]["mean"] == 1.0
+    assert cells["IQL"][DATASET]["comparison_success_rate"]["mean"] == 0.4
+    assert cells["IQL"][DATASET]["protocol_success_mean_return"]["mean"] == -30.0
+    assert cells["IDQL"][DATASET]["protocol_success_rate"]["mean"] == 0.8
 
 
 def test_diffusion_bc_runs_record_their_arg_max_rule_and_older_runs_say_theirs():
