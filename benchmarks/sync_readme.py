@@ -9,9 +9,10 @@ A table in the README is marked with the report it comes from and the bold title
     <!-- end table -->
 
 ``python benchmarks/sync_readme.py`` rewrites every marked table from its report (the first table after the report's
-first line that starts with ``**<title>``); ``--check`` changes nothing and exits 1 naming each table that differs, as
-``tests/test_readme_reports.py`` does. The prose around a table (what the numbers say) is not generated: it is written
-from the tables, and quotes them.
+first line that starts with ``**<title>``; a marker indented inside a list item gets its table at its indentation,
+and ends at an end marker indented the same, so the table stays in the item); ``--check`` changes nothing and exits
+1 naming each table that differs, as ``tests/test_readme_reports.py`` does. The prose around a table (what the
+numbers say) is not generated: it is written from the tables, and quotes them.
 """
 
 import argparse
@@ -21,7 +22,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
-BEGIN = re.compile(r"^<!-- table: (?P<report>[^|]+?) \| (?P<title>.+?) -->$")
+BEGIN = re.compile(r"^(?P<indent> *)<!-- table: (?P<report>[^|]+?) \| (?P<title>.+?) -->$")
 END = "<!-- end table -->"
 
 
@@ -63,11 +64,12 @@ def synced(text: str, repo: Path | None = None) -> tuple[str, list[str]]:
         match = BEGIN.match(line)
         if not match:
             continue
-        end = next((j for j in range(index, len(lines)) if lines[j] == END), None)
+        indent = match["indent"]
+        end = next((j for j in range(index, len(lines)) if lines[j] == indent + END), None)
         if end is None:
-            raise ReportTableError(f"'{line}' has no '{END}' after it")
+            raise ReportTableError(f"'{line}' has no '{indent + END}' after it")
         # The blank line ends the table: GFM would take the marker for one more row of it.
-        table = [*report_table(repo / match["report"], match["title"]), ""]
+        table = [indent + row for row in report_table(repo / match["report"], match["title"])] + [""]
         if lines[index:end] != table:
             changed.append(f"{match['report']} | {match['title']}")
         out.extend(table)

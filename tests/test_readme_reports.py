@@ -47,6 +47,18 @@ def test_a_stale_table_is_replaced_by_the_reports_and_named(tmp_path):
     assert sync_readme.synced(text, tmp_path) == (text, []), "a synced README is a fixed point"
 
 
+def test_a_marker_inside_a_list_item_keeps_its_table_in_the_item(tmp_path):
+    (tmp_path / "r.md").write_text(REPORT)
+    item = "\n".join(["- A bullet:", "", "  <!-- table: r.md | Return, final -->", "  <!-- end table -->", "  More."])
+    text, changed = sync_readme.synced(item, tmp_path)
+    assert changed == ["r.md | Return, final"]
+    assert text.splitlines()[3:7] == ["  | | a | b |", "  |---|---|---|", "  | CoQL | -30.0 | -40.0 |", ""]
+    assert text.endswith("  <!-- end table -->\n  More.") and sync_readme.synced(text, tmp_path) == (text, [])
+    # The end marker belongs to its indentation: one at another is no end.
+    with pytest.raises(sync_readme.ReportTableError, match="has no '  <!-- end table -->'"):
+        sync_readme.synced(item.replace("  <!-- end table -->", "<!-- end table -->"), tmp_path)
+
+
 def test_the_title_picks_its_own_table(tmp_path):
     (tmp_path / "r.md").write_text(REPORT)
     assert sync_readme.report_table(tmp_path / "r.md", "Success rate, final") == [
