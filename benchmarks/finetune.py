@@ -10,8 +10,10 @@ offline share of each batch that falls from 1 to RLPD's 0.5 while the online buf
 The zoo entry's fine-tuning settings apply (CoQL on navigation: ``online_actor_learning_rate=0.0``, the actor kept as
 offline training left it). SAC (SB3's defaults) learns from scratch for the same ``online_steps``. Every
 ``eval_freq`` env steps, and once before the first env step (for CoQL and IQL: the offline
-starting point), SB3's ``EvalCallback`` rolls the policy out for ``n_eval_episodes`` episodes with
-``deterministic=False`` (the paper's stochastic energy-based selection for CoQL, IQL's and SAC's Gaussian sample).
+starting point), SB3's ``EvalCallback`` rolls the policy out for ``n_eval_episodes`` episodes, each method as its
+authors evaluate it (``EVALUATION_DETERMINISTIC``): CoQL with the paper's stochastic energy-based selection
+(``deterministic=False``), IQL and SAC with their Gaussian's mean (``deterministic=True``). After the last env step the
+policy is evaluated once more with the other selection, for comparison.
 Return, success rate (where the env reports it) and the D4RL-normalised score (on D4RL tasks) against env steps are
 aggregated as the mean over seeds with a 95% stratified-bootstrap interval (``rliable``; a plain numpy percentile
 bootstrap when it is not installed). The critic's values on offline and online transitions (and the discounted returns
@@ -58,6 +60,11 @@ NAVIGATION_DATASET = "navigation/slow-noisy-v1"
 # (method key, label); the fine-tuned methods first.
 METHODS = {"coql": "CoQL", "iql": "IQL", "sac": "SAC from scratch"}
 OFFLINE_METHODS = ("coql", "iql")
+# Each method's evaluation protocol, as its authors evaluate it: CoQL samples among its N candidates by the softmax
+# over Q (the paper's protocol); IQL acts with its Gaussian's mean (IQL's evaluation.py, temperature=0.0, which its
+# train_finetune.py uses too); SAC with its mean (the SAC paper's evaluation, and SB3's EvalCallback default).
+# Runs recorded before 2026-12-24 sampled IQL and SAC; they are trained again, not mixed in.
+EVALUATION_DETERMINISTIC = {"coql": False, "iql": True, "sac": True}
 QUICK = {
     # Navigation: its zoo configs' budget; elsewhere (MuJoCo): the medium Table 1 budget (see quick_offline_steps).
     "offline_steps": None,
@@ -120,8 +127,12 @@ class FineTuningCurve(CurveCallback):
     """The benchmarks' ``CurveCallback`` from the offline starting point (an evaluation before the first env step),
     also counting the training episodes' returns and successes and probing the critic at every evaluation."""
 
-    def __init__(self, eval_env, n_eval_episodes: int, eval_freq: int, log_path: str, probe=None):
-        super().__init__(eval_env, n_eval_episodes, eval_freq, log_path, evaluate_at_start=True)
+    def __init__(
+        self, eval_env, n_eval_episodes: int, eval_freq: int, log_path: str, probe=None, deterministic: bool = False
+    ):
+        super().__init__(
+            eval_env, n_eval_episodes, eval_freq, log_path, evaluate_at_start=True, deterministic=deterministic
+        )
         self.probe = probe
         self.train_episodes: list[dict[str, Any]] = []
         self.probes: list[dict[str, Any]] = []
@@ -251,6 +262,7 @@ def train_one(job: dict) -> dict:
 
     import sb3_coql  # noqa: F401  (registers the navigation env and datasets)
     from sb3_coql import ALGORITHMS
+    from sb3_coql.common.evaluation import evaluate_with_success
     from sb3_coql.datasets import load_offline_data
 
     th.set_num_threads(job["threads"])
@@ -260,7 +272,7 @@ def train_one(job: dict) -> dict:
     record: dict[str, Any] = {
         "method": method, "label": METHODS[method], "env": env_id, "dataset": job["dataset"], "seed": seed,
         "online_steps": job["online_steps"], "eval_freq": job["eval_freq"], "n_eval_episodes": job["n_eval_episodes"],
-        "started": utc_now(),
+        "deterministic": EVALUATION_DETERMINISTIC[method], "started": utc_now(),
     }
     probe = None
     if method == "sac":
@@ -292,16 +304,27 @@ def train_one(job: dict) -> dict:
         rows = np.random.default_rng(0).choice(len(data.actions), min(N_PROBE, len(data.actions)), replace=False)
         probe = critic_probe(data.observations[rows], data.actions[rows])
     with tempfile.TemporaryDirectory(prefix="finetune_eval_") as log_path:
-        callback = FineTuningCurve(eval_env, job["n_eval_episodes"], job["eval_freq"], log_path, probe)
+        callback = FineTuningCurve(
+            eval_env, job["n_eval_episodes"], job["eval_freq"], log_path, probe, record["deterministic"]
+        )
         start = time.perf_counter()
         if method == "sac":
             model.learn(job["online_steps"], callback=callback)
         else:
             model.learn(job["online_steps"], callback=callback, online=True)
         online_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    other = evaluate_with_success(model, eval_env, job["n_eval_episodes"], deterministic=not record["deterministic"])
+    record["comparison_final"] = {
+        "deterministic": not record["deterministic"],
+        "mean_return": other.mean_return,
+        "success_rate": other.success_rate,
+        "returns": other.returns.tolist(),
+    }
+    comparison_seconds = time.perf_counter() - start
     record.update(
         online_seconds=round(online_seconds - callback.eval_seconds, 1),
-        eval_seconds=round(callback.eval_seconds, 1),
+        eval_seconds=round(callback.eval_seconds + comparison_seconds, 1),
         curve=callback.curve("env_steps"),
         train_episodes=callback.train_episodes,
         critic_probes=callback.probes,
@@ -390,6 +413,10 @@ def with_normalized_scores(runs: list[dict], dataset: str) -> list[dict]:
         returns = np.asarray(run["curve"]["mean_return"], dtype=float)
         normalized = 100 * (returns - random_return) / (expert_return - random_return)
         scored.append({**run, "curve": {**run["curve"], "normalized_score": normalized.tolist()}})
+        if "comparison_final" in run:
+            other = run["comparison_final"]
+            score = 100 * (other["mean_return"] - random_return) / (expert_return - random_return)
+            scored[-1]["comparison_final"] = {**other, "normalized_score": score}
     return scored
 
 
@@ -493,10 +520,14 @@ def second_half(runs: list[dict], method: str, metric: str, online_steps: int) -
             pairs = zip(curve["env_steps"], curve[metric], strict=True)
             late = [value for step, value in pairs if step >= online_steps // 2]
             values.append(np.mean(late) if late else float("nan"))
+    return interval_text(values, metric_format(metric))
+
+
+def interval_text(values: list[float], fmt: str) -> str:
+    """'mean [lower, upper]' over seeds (the bootstrap interval of ``interval_estimates``); a dash with no value."""
     if not values or np.isnan(values).all():
         return MISSING
     mean, lower, upper, _ = interval_estimates(np.array([values]).T)
-    fmt = metric_format(metric)
     return f"{format(mean[0], fmt)} [{format(lower[0], fmt)}, {format(upper[0], fmt)}]"
 
 
@@ -570,10 +601,13 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         f"{ratio_text(budget['offline_data_ratio'], budget.get('buffer_size'))}. {online_actor_text(runs)} "
         f"SAC is SB3's "
         f"`SAC('MlpPolicy')` with its defaults (`learning_starts=100`, [256, 256], auto entropy), trained from "
-        f"scratch for the same {steps} env steps. Evaluation: SB3's `EvalCallback` with `deterministic=False` "
-        f"(CoQL: sampling among the N candidates by the softmax over Q, the paper's protocol; IQL and SAC: their "
-        f"Gaussian sample), {budget['n_eval_episodes']} episodes every {budget['eval_freq']} env steps and once "
-        f"before the first one (the offline starting point). Seeds {budget['seeds']} (finished: "
+        f"scratch for the same {steps} env steps. Evaluation: SB3's `EvalCallback`, each method as its authors "
+        f"evaluate it: CoQL with `deterministic=False` (sampling among the N candidates by the softmax over Q, the "
+        f"paper's protocol), IQL and SAC with `deterministic=True` (their Gaussian's mean: IQL's evaluation.py acts "
+        f"at temperature 0, the SAC paper evaluates the mean), {budget['n_eval_episodes']} episodes every "
+        f"{budget['eval_freq']} env steps and once before the first one (the offline starting point); after the "
+        f"last env step, {budget['n_eval_episodes']} more episodes with the other selection, for comparison. "
+        f"Seeds {budget['seeds']} (finished: "
         + ", ".join(f"{METHODS[m]} {s}" for m, s in seeds_done.items())
         + f"). Cells: mean over seeds [{CONFIDENCE:.0%} interval: {interval}, {BOOTSTRAP_REPS} resamples]. "
         f"One torch thread per run; {report['runs_finished']} runs finished; training and evaluation time summed "
@@ -601,6 +635,7 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         f"2nd half: each seed's mean over its evaluations at env steps >= {steps // 2}, then the mean over seeds "
         f"[interval]: less noisy than one evaluation of {budget['n_eval_episodes']} episodes.",
     ]
+    lines += ["", *comparison_lines(runs, metrics, steps)]
     lines += [
         "",
         "Paired differences per seed (mean [interval] (seeds)):",
@@ -622,6 +657,35 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
     diagnostics = diagnostics_lines(runs, navigation=env == NAVIGATION_ENV, has_success=has_success)
     lines += ["", *diagnostics, "", f"Figure: `{shown}`"]
     write_report(report, output, lines)
+
+
+def comparison_lines(runs: list[dict], metrics: list[tuple[str, str, str]], steps: int) -> list[str]:
+    """
+    After the last env step, each method under its protocol and under the other selection (mean [interval] over
+    the seeds that recorded both; runs recorded before 2026-12-24 have no comparison).
+    """
+    lines = [
+        f"After {steps} env steps, each method's protocol against the other selection (the same seeds' last "
+        f"evaluation; CoQL's other selection is the arg-max over Q, IQL's and SAC's a sample of their Gaussian):",
+        "",
+        "| | selection | " + " | ".join(f"{name} | {name}, other selection" for _, name, _ in metrics) + " |",
+        "|---" * (2 + 2 * len(metrics)) + "|",
+    ]
+    for method, label in METHODS.items():
+        compared = [run for run in runs if run["method"] == method and "comparison_final" in run]
+        if not compared:
+            continue
+        own = "mean" if EVALUATION_DETERMINISTIC[method] else "softmax over Q"
+        other = "a sample" if EVALUATION_DETERMINISTIC[method] else "arg-max over Q"
+        row = [f"{label} ({len(compared)} seeds)", f"{own} / {other}"]
+        for metric, _, fmt in metrics:
+            mine = [run["curve"][metric][-1] for run in compared]
+            theirs = [run["comparison_final"].get(metric, float("nan")) for run in compared]
+            row += [interval_text(mine, fmt), interval_text(theirs, fmt)]
+        lines.append("| " + " | ".join(row) + " |")
+    if len(lines) == 4:
+        return []
+    return lines
 
 
 def offline_probe_return(run: dict, cache: dict) -> float:
@@ -824,10 +888,12 @@ def main() -> None:
 
 def same_budget(run: dict, budget: dict, env_id: str) -> bool:
     """
-    Whether a finished run used this budget and today's zoo configuration of its method (SAC has no offline phase
-    and SB3's defaults; None offline steps: the zoo config's).
+    Whether a finished run used this budget, its method's evaluation protocol and today's zoo configuration of its
+    method (SAC has no offline phase and SB3's defaults; None offline steps: the zoo config's). A run without a
+    recorded protocol sampled (``deterministic=False``).
     """
     same_online = all(run[key] == budget[key] for key in ("online_steps", "eval_freq", "n_eval_episodes"))
+    same_online = same_online and run.get("deterministic", False) == EVALUATION_DETERMINISTIC[run["method"]]
     if run["method"] == "sac":
         return same_online
     _, zoo = offline_hyperparameters(run["method"], env_id, run["dataset"], budget["offline_steps"])

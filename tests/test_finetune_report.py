@@ -33,6 +33,12 @@ def report_of(runs: list[dict], env: str, dataset: str) -> dict:
     }
 
 
+# The budget the resume tests run with: the recommended fine-tuning settings, a tiny schedule.
+RESUMED_BUDGET = {
+    "online_steps": 20, "eval_freq": 10, "n_eval_episodes": 2, "offline_steps": 30,
+    **{key: finetune.RECOMMENDED_SETTINGS[key] for key in finetune.FINETUNE_DEFAULTS},
+}
+
 def test_navigation_reports_success_and_no_normalised_score(tmp_path):
     dataset = "navigation/slow-noisy-v1"
     runs = [
@@ -70,8 +76,7 @@ def test_a_d4rl_task_reports_the_normalised_score_and_no_success(tmp_path, monke
 
 def test_a_run_is_resumed_only_with_the_budget_and_the_zoo_config_it_ran_with():
     dataset, env = "navigation/slow-noisy-v1", finetune.NAVIGATION_ENV
-    budget = {"online_steps": 20, "eval_freq": 10, "n_eval_episodes": 2, "offline_steps": 30,
-              **{key: finetune.RECOMMENDED_SETTINGS[key] for key in finetune.FINETUNE_DEFAULTS}}
+    budget = RESUMED_BUDGET
     _, zoo = finetune.offline_hyperparameters("coql", env, dataset, 30)
     run = finished_run("coql", 0, [0.0] * 3, [0.0] * 3, dataset)
     run["hyperparameters"] = {**zoo, **{key: budget[key] for key in finetune.FINETUNE_DEFAULTS}}
@@ -81,3 +86,29 @@ def test_a_run_is_resumed_only_with_the_budget_and_the_zoo_config_it_ran_with():
     # The zoo entry changed since the run (here: its learning rate): the run is trained again.
     stale = {**run, "hyperparameters": {**run["hyperparameters"], "learning_rate": 0.123}}
     assert not finetune.same_budget(stale, budget, env)
+
+
+def test_iql_and_sac_are_evaluated_by_their_mean_and_older_sampled_runs_are_trained_again():
+    dataset, env = "navigation/slow-noisy-v1", finetune.NAVIGATION_ENV
+    budget = RESUMED_BUDGET
+    assert finetune.EVALUATION_DETERMINISTIC == {"coql": False, "iql": True, "sac": True}
+    sampled = finished_run("sac", 0, [0.0] * 3, [0.0] * 3, dataset)  # recorded before the protocol: no key
+    assert not finetune.same_budget(sampled, budget, env)
+    assert finetune.same_budget({**sampled, "deterministic": True}, budget, env)
+
+
+def test_the_report_compares_each_protocol_with_the_other_selection(tmp_path):
+    dataset = "navigation/slow-noisy-v1"
+    runs = []
+    for seed in (0, 1):
+        run = finished_run("sac", seed, [-100.0, -80.0, -60.0], [0.0, 0.5, 1.0], dataset)
+        run["deterministic"] = True
+        run["comparison_final"] = {"deterministic": False, "mean_return": -90.0 - seed, "success_rate": 0.5}
+        runs.append(run)
+    runs.append(finished_run("coql", 0, [-100.0, -80.0, -70.0], [0.0, 0.5, 0.5], dataset))  # no comparison
+    finetune.write_outputs(report_of(runs, finetune.NAVIGATION_ENV, dataset), tmp_path / "nav", tmp_path / "nav.png")
+    text = (tmp_path / "nav.md").read_text()
+    assert "IQL and SAC with `deterministic=True`" in text
+    row = "| SAC from scratch (2 seeds) | mean / a sample | -60.0 [-60.0, -60.0] | -90.5 [-91.0, -90.0] |"
+    assert row + " 1.00 [1.00, 1.00] | 0.50 [0.50, 0.50] |" in text
+    assert "| CoQL (1 seeds) | softmax" not in text  # a run without a comparison gets no row
