@@ -865,7 +865,7 @@ def main() -> None:
                 if same_budget(run, budget, args.env):
                     finished.append(run)
                     continue
-                print(f"{path} was run with another budget: training it again", flush=True)
+                print(f"{path} was run with another budget or evaluation protocol: training it again", flush=True)
             jobs.append(
                 {
                     "method": method, "seed": seed, "env": args.env, "dataset": args.dataset,
