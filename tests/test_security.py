@@ -692,9 +692,14 @@ def test_a_dataset_build_killed_at_random_points_leaves_no_half_dataset(tmp_path
         assert all("stopped before it finished" in build.describe() for build in leftovers)
         interrupted += any(build.pid == pid for build in leftovers)
     # A rebuild killed: the previous whole dataset (3 episodes) stays until the new one (6) is whole.
+    # Every other kill times its delay from the child's first build start (its staging folder), not from the fork:
+    # a child starved on a loaded machine is still killed mid-build, so `interrupted` does not depend on the load.
+    # The child rebuilds forever, so its staging folder always appears.
     _build_dataset(root, 3, replace=True)
-    for _ in range(N_BUILD_KILLS - N_BUILD_KILLS // 2):
+    for index in range(N_BUILD_KILLS - N_BUILD_KILLS // 2):
         pid = _fork(lambda: [_build_dataset(root, 6, replace=True) for _ in itertools.count()])
+        if index % 2:
+            _wait_for_staging(pid, root)
         kills += _kill(pid, float(rng.uniform(0, 1.5) * build_seconds))
         assert _complete_episodes(root) in (3, 6)
         interrupted += any(build.pid == pid for build in interrupted_builds(root / DATASET_ID, root))
@@ -786,6 +791,15 @@ def test_temporaries_of_a_killed_writer_are_removed_only_when_it_is_dead(tmp_pat
 def _staging_of(pid: int, root: Path) -> Path | None:
     """The staging folder that process ``pid`` builds in (hidden, in the Minari root), once it has one."""
     return next((p for p in root.glob(".*.partial") if f"-{pid}." in p.name), None)
+
+
+def _wait_for_staging(pid: int, root: Path) -> Path:
+    """Wait until process ``pid`` has begun its build (its staging folder exists in the Minari root)."""
+    deadline = time.monotonic() + 60
+    while (staging := _staging_of(pid, root)) is None:
+        assert time.monotonic() < deadline, "the build never started"
+        time.sleep(0.005)
+    return staging
 
 
 def _kill_mid_collection(work, root: Path) -> int:
