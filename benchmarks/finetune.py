@@ -408,15 +408,16 @@ def with_normalized_scores(runs: list[dict], dataset: str) -> list[dict]:
     except Exception as error:  # the report must not fail on a machine without the dataset
         print(f"no normalised scores: {error}", flush=True)
         return runs
+    def normalized(returns):
+        return 100 * (np.asarray(returns, dtype=float) - random_return) / (expert_return - random_return)
+
     scored = []
     for run in runs:
-        returns = np.asarray(run["curve"]["mean_return"], dtype=float)
-        normalized = 100 * (returns - random_return) / (expert_return - random_return)
-        scored.append({**run, "curve": {**run["curve"], "normalized_score": normalized.tolist()}})
+        scores = normalized(run["curve"]["mean_return"]).tolist()
+        scored.append({**run, "curve": {**run["curve"], "normalized_score": scores}})
         if "comparison_final" in run:
             other = run["comparison_final"]
-            score = 100 * (other["mean_return"] - random_return) / (expert_return - random_return)
-            scored[-1]["comparison_final"] = {**other, "normalized_score": score}
+            scored[-1]["comparison_final"] = {**other, "normalized_score": float(normalized(other["mean_return"]))}
     return scored
 
 
@@ -664,13 +665,7 @@ def comparison_lines(runs: list[dict], metrics: list[tuple[str, str, str]], step
     After the last env step, each method under its protocol and under the other selection (mean [interval] over
     the seeds that recorded both; runs recorded before 2026-12-24 have no comparison).
     """
-    lines = [
-        f"After {steps} env steps, each method's protocol against the other selection (the same seeds' last "
-        f"evaluation; CoQL's other selection is the arg-max over Q, IQL's and SAC's a sample of their Gaussian):",
-        "",
-        "| | selection | " + " | ".join(f"{name} | {name}, other selection" for _, name, _ in metrics) + " |",
-        "|---" * (2 + 2 * len(metrics)) + "|",
-    ]
+    rows = []
     for method, label in METHODS.items():
         compared = [run for run in runs if run["method"] == method and "comparison_final" in run]
         if not compared:
@@ -682,10 +677,17 @@ def comparison_lines(runs: list[dict], metrics: list[tuple[str, str, str]], step
             mine = [run["curve"][metric][-1] for run in compared]
             theirs = [run["comparison_final"].get(metric, float("nan")) for run in compared]
             row += [interval_text(mine, fmt), interval_text(theirs, fmt)]
-        lines.append("| " + " | ".join(row) + " |")
-    if len(lines) == 4:
+        rows.append("| " + " | ".join(row) + " |")
+    if not rows:
         return []
-    return lines
+    return [
+        f"After {steps} env steps, each method's protocol against the other selection (the same seeds' last "
+        f"evaluation; CoQL's other selection is the arg-max over Q, IQL's and SAC's a sample of their Gaussian):",
+        "",
+        "| | selection | " + " | ".join(f"{name} | {name}, other selection" for _, name, _ in metrics) + " |",
+        "|---" * (2 + 2 * len(metrics)) + "|",
+        *rows,
+    ]
 
 
 def offline_probe_return(run: dict, cache: dict) -> float:

@@ -39,6 +39,7 @@ RESUMED_BUDGET = {
     **{key: finetune.RECOMMENDED_SETTINGS[key] for key in finetune.FINETUNE_DEFAULTS},
 }
 
+
 def test_navigation_reports_success_and_no_normalised_score(tmp_path):
     dataset = "navigation/slow-noisy-v1"
     runs = [

@@ -793,11 +793,14 @@ def _staging_of(pid: int, root: Path) -> Path | None:
     return next((p for p in root.glob(".*.partial") if f"-{pid}." in p.name), None)
 
 
-def _wait_for_staging(pid: int, root: Path) -> Path:
-    """Wait until process ``pid`` has begun its build (its staging folder exists in the Minari root)."""
+def _wait_for_staging(pid: int, root: Path, recording: bool = False) -> Path:
+    """
+    Wait until process ``pid`` has begun its build (its staging folder exists in the Minari root) and, with
+    ``recording``, until its DataCollector records (its temporary episode storage, tmpXXXX, is in that folder).
+    """
     deadline = time.monotonic() + 60
-    while (staging := _staging_of(pid, root)) is None:
-        assert time.monotonic() < deadline, "the build never started"
+    while (staging := _staging_of(pid, root)) is None or (recording and not any(staging.glob("tmp*"))):
+        assert time.monotonic() < deadline, "the build never started" + (" recording" if recording else "")
         time.sleep(0.005)
     return staging
 
@@ -805,11 +808,7 @@ def _wait_for_staging(pid: int, root: Path) -> Path:
 def _kill_mid_collection(work, root: Path) -> int:
     """Fork ``work`` (a bandit build far too long to finish), SIGKILL it while its DataCollector is recording."""
     pid = _fork(work)
-    deadline = time.monotonic() + 60
-    # The collector's temporary episode storage (tmpXXXX) inside the staging folder: recording has begun.
-    while (staging := _staging_of(pid, root)) is None or not any(staging.glob("tmp*")):
-        assert time.monotonic() < deadline, "the build never started recording"
-        time.sleep(0.02)
+    _wait_for_staging(pid, root, recording=True)
     assert _kill(pid, 0.3), "the build finished before the kill: the test would show nothing"
     return pid
 
