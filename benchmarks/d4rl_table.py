@@ -65,6 +65,7 @@ from sb3_coql.files import atomic_write_text
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
 # file by path (tests/test_d4rl.py).
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from confidence import CELL_REPS, CONFIDENCE, METHOD, interval_estimate
 from results_io import DOCS, RESULTS, code_version, run_metadata, utc_now, write_report
 
 
@@ -148,9 +149,6 @@ EMA_START_SHARE = 10
 IDQL_EMA_MIN_STEPS = 5000
 FULL_STEPS_WITHOUT_CONFIG = 1_000_000  # Diffusion-QL, IQL and CoQL train 1M gradient steps on D4RL
 CHECKPOINT_EVERY = 500
-# Seeds resampled for the confidence interval of a mean over seeds (percentile bootstrap), from a fixed generator.
-BOOTSTRAP_RESAMPLES = 10_000
-CONFIDENCE = 0.95
 
 # Diffusion-QL's own numbers: Table 1 of Wang, Hunt & Zhou, "Diffusion Policies as an Expressive Policy Class for
 # Offline RL", ICLR 2023 (arXiv:2208.06193), "Diffusion-QL" column, mean ± std of the D4RL-normalised score, keyed by
@@ -458,18 +456,13 @@ def run_one(
     return result
 
 
-def bootstrap_interval(
-    values: list[float], confidence: float = CONFIDENCE, n_resamples: int = BOOTSTRAP_RESAMPLES
-) -> tuple[float, float] | None:
+def bootstrap_interval(values: list[float]) -> tuple[float, float] | None:
     """
-    Percentile bootstrap confidence interval of the mean of ``values`` (the per-seed scores), resampled with a fixed
-    generator so that a table is reproducible; None for fewer than two values, which have no spread to resample.
+    The 95% bootstrap confidence interval of the mean of ``values`` (the per-seed scores; ``confidence.py``, as every
+    benchmark: the same runs give the same interval); None for fewer than two values, which have no spread to resample.
     """
-    if len(values) < 2:
-        return None
-    samples = np.random.default_rng(0).choice(np.asarray(values, dtype=float), (n_resamples, len(values)))
-    low, high = np.quantile(samples.mean(axis=1), [(1 - confidence) / 2, (1 + confidence) / 2])
-    return float(low), float(high)
+    _, lower, upper = interval_estimate(values)
+    return None if lower is None else (lower, upper)
 
 
 def summarize(
@@ -739,7 +732,7 @@ def main(argv: list[str] | None = None) -> None:
             "eval_every": args.eval_every or budget.eval_every,
             "n_eval_episodes": args.n_eval_episodes or budget.n_eval_episodes,
             "selection": "stochastic (softmax over Q) for candidate-selecting methods; IQL: the Gaussian's mean",
-            "interval": f"{CONFIDENCE:.0%} percentile bootstrap over seeds ({BOOTSTRAP_RESAMPLES} resamples)",
+            "interval": f"{CONFIDENCE:.0%} {METHOD} over seeds ({CELL_REPS} resamples)",
             "observations": observation_handling(results),
         },
         "seeds": args.seeds,

@@ -15,10 +15,10 @@ authors evaluate it (``EVALUATION_DETERMINISTIC``): CoQL with the paper's stocha
 (``deterministic=False``), IQL and SAC with their Gaussian's mean (``deterministic=True``). After the last env step the
 policy is evaluated once more with the other selection, for comparison.
 Return, success rate (where the env reports it) and the D4RL-normalised score (on D4RL tasks) against env steps are
-aggregated as the mean over seeds with a 95% stratified-bootstrap interval (``rliable``; a plain numpy percentile
-bootstrap when it is not installed). The critic's values on offline and online transitions (and the discounted returns
-the online episodes actually earned) are recorded at every evaluation, to tell
-why fine-tuning helps or does not.
+aggregated as the mean over seeds with a 95% stratified-bootstrap interval (``rliable``, through
+``benchmarks/confidence.py``: the same runs give the same intervals). The critic's values on offline and online
+transitions (and the discounted returns the online episodes actually earned) are recorded at every evaluation, to
+tell why fine-tuning helps or does not.
 
 Writes ``benchmarks/results/finetune.{json,md}`` and ``docs/finetune.png`` (other datasets: ``finetune_<name>``).
 Every (method, seed) run writes its own JSON into ``--runs-dir`` when it finishes (atomically, so a killed run
@@ -44,7 +44,6 @@ import os
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +51,7 @@ import numpy as np
 
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when it is imported by path.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from confidence import CELL_REPS, CONFIDENCE, METHOD, curve_interval
 from curves import CurveCallback
 from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
@@ -84,8 +84,6 @@ FULL = {
     "n_eval_episodes": 50,
     "seeds": [0, 1, 2, 3, 4],
 }
-CONFIDENCE = 0.95
-BOOTSTRAP_REPS = 5000
 # Transitions (offline and online) the critic is probed on at every evaluation.
 N_PROBE = 1000
 MISSING = "\u2013"
@@ -350,36 +348,6 @@ def train_one(job: dict) -> dict:
 # ----------------------------------------------------------------------------------------------- aggregation
 
 
-def interval_estimates(scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
-    """
-    Mean over runs (axis 0) of every column and its 95% bootstrap interval over runs, per column.
-
-    :param scores: (n_runs, n_columns)
-    :return: mean, lower, upper (each n_columns) and the method's name
-    """
-    scores = np.asarray(scores, dtype=float)
-    if len(scores) == 1:
-        return scores[0], scores[0], scores[0], "one run: no interval"
-    try:
-        from rliable import library as rly
-
-        with warnings.catch_warnings():
-            # arch (under rliable) deprecates the RandomState that rliable passes it; the draws are the same.
-            warnings.simplefilter("ignore", FutureWarning)
-            points, intervals = rly.get_interval_estimates(
-                {"runs": scores}, lambda runs: np.mean(runs, axis=0), reps=BOOTSTRAP_REPS,
-                confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(0),
-            )
-        return points["runs"], intervals["runs"][0], intervals["runs"][1], "rliable stratified bootstrap (percentile)"
-    except ImportError:
-        rng = np.random.default_rng(0)
-        draws = rng.integers(0, len(scores), (BOOTSTRAP_REPS, len(scores)))
-        means = scores[draws].mean(axis=1)
-        tail = 100 * (1 - CONFIDENCE) / 2
-        lower, upper = np.percentile(means, [tail, 100 - tail], axis=0)
-        return scores.mean(axis=0), lower, upper, "numpy percentile bootstrap"
-
-
 # (key in a run's curve, name, format): the metrics a report shows, where its runs have them.
 METRICS = (
     ("mean_return", "return", ".1f"),
@@ -443,9 +411,8 @@ def aggregate_curves(runs: list[dict]) -> dict[str, dict]:
         }
         for metric in (key for key, _, _ in METRICS if all(key in run["curve"] for run in method_runs)):
             values = np.array([run["curve"][metric][:n_points] for run in method_runs], dtype=float)
-            mean, lower, upper, how = interval_estimates(values)
+            mean, lower, upper = curve_interval(values, CELL_REPS)
             aggregated[metric] = {"mean": mean.tolist(), "lower": lower.tolist(), "upper": upper.tolist()}
-            aggregated["interval"] = how
         curves[method] = aggregated
     return curves
 
@@ -525,10 +492,10 @@ def second_half(runs: list[dict], method: str, metric: str, online_steps: int) -
 
 
 def interval_text(values: list[float], fmt: str) -> str:
-    """'mean [lower, upper]' over seeds (the bootstrap interval of ``interval_estimates``); a dash with no value."""
+    """'mean [lower, upper]' over seeds (the bootstrap interval of ``curve_interval``); a dash with no value."""
     if not values or np.isnan(values).all():
         return MISSING
-    mean, lower, upper, _ = interval_estimates(np.array([values]).T)
+    mean, lower, upper = curve_interval(np.array([values]).T, CELL_REPS)
     return f"{format(mean[0], fmt)} [{format(lower[0], fmt)}, {format(upper[0], fmt)}]"
 
 
@@ -545,7 +512,7 @@ def paired_difference(runs: list[dict], method: str, other: str | None, metric: 
     values = np.array([list(pairs.values())], dtype=float).T
     if np.isnan(values).all():
         return MISSING
-    mean, lower, upper, _ = interval_estimates(values)
+    mean, lower, upper = curve_interval(values, CELL_REPS)
     fmt = metric_format(metric)
     return f"{mean[0]:+{fmt}} [{lower[0]:+{fmt}}, {upper[0]:+{fmt}}] ({len(pairs)})"
 
@@ -591,7 +558,8 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         plot(curves, metrics, figure, title)
     steps = budget["online_steps"]
     seeds_done = {method: sorted(run["seed"] for run in runs if run["method"] == method) for method in METHODS}
-    interval = next(iter(curves.values()))["interval"] if curves else MISSING
+    several_seeds = any(len(curve["seeds"]) > 1 for curve in curves.values())
+    interval = METHOD if several_seeds else "one seed: no interval"
     lines = [
         f"# Offline-to-online fine-tuning on {env} ({dataset})",
         "",
@@ -610,7 +578,7 @@ def write_outputs(report: dict, output: Path, figure: Path) -> None:
         f"last env step, {budget['n_eval_episodes']} more episodes with the other selection, for comparison. "
         f"Seeds {budget['seeds']} (finished: "
         + ", ".join(f"{METHODS[m]} {s}" for m, s in seeds_done.items())
-        + f"). Cells: mean over seeds [{CONFIDENCE:.0%} interval: {interval}, {BOOTSTRAP_REPS} resamples]. "
+        + f"). Cells: mean over seeds [{CONFIDENCE:.0%} interval: {interval}, {CELL_REPS} resamples]. "
         f"One torch thread per run; {report['runs_finished']} runs finished; training and evaluation time summed "
         f"over runs {report['seconds_total'] / 60:.1f} min.",
         "",

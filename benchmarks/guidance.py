@@ -21,8 +21,8 @@ models with the same sampling seed and the same evaluation episodes, so settings
 Cost per setting: the denoiser rows evaluated per chosen action and the Q~ rows (guidance gradients and pruning
 scores), counted by forward hooks during one single-observation ``predict``, and the milliseconds of that ``predict``,
 measured side by side: all settings of one seed (CoQL's and IDQL's) in one process, in shuffled round-robin order.
-Seeds are aggregated as the mean with a 95% bootstrap interval over seeds (``rliable`` when installed, else a numpy
-percentile bootstrap, as ``benchmarks/finetune.py``); the differences to unguided CoQL are paired by seed.
+Seeds are aggregated as the mean with a 95% stratified-bootstrap interval over seeds (``rliable``, through
+``benchmarks/confidence.py``, as every benchmark); the differences to unguided CoQL are paired by seed.
 
 Every (task, seed) writes its own JSON (``benchmarks/results/guidance_run__<task>__seed<k>.json``) when it finishes;
 running the command again skips the finished ones; ``--report-only`` trains nothing and rewrites
@@ -59,7 +59,7 @@ import numpy as np
 # results_io and finetune sit beside this script; their folder is on sys.path when it runs, not when imported by path.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 # The statistics of the navigation protocol, shared with the fine-tuning benchmark.
-from finetune import interval_estimates
+from confidence import METHOD, curve_interval
 from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
 NAVIGATION_ENV = "sb3_coql/Navigation-v0"
@@ -537,7 +537,7 @@ def interval_cell(values: list[float], fmt: str, signed: bool = False) -> str:
     values = [value for value in values if value is not None and np.isfinite(value)]
     if not values:
         return MISSING
-    mean, lower, upper, _ = interval_estimates(np.array(values, dtype=float)[:, None])
+    mean, lower, upper = curve_interval(np.array(values, dtype=float)[:, None])
     spec = f"+{fmt}" if signed else fmt
     if len(values) == 1:
         return f"{mean[0]:{spec}} (1 seed)"
@@ -703,7 +703,7 @@ def plot(tables: dict[str, list[dict]], cosines: list[dict] | None, titles: dict
         for entry in tables[panel]:
             color, marker = FAMILY_STYLE[entry["family"]]
             quality = np.array(entry[metric], dtype=float)
-            mean, lower, upper, _ = interval_estimates(quality[:, None])
+            mean, lower, upper = curve_interval(quality[:, None])
             x = float(np.median(entry["ms_median_per_seed"]))
             legend = entry["family"] if entry["family"] not in labelled else None
             labelled.add(entry["family"])
@@ -764,7 +764,7 @@ def write_all(
             for algo in ("coql", "idql")
         }
         titles[task] = f"{first['env']}, {first['dataset']} ({len(runs)} seeds; mean, 95% CI)"
-        interval = interval_estimates(np.array([[0.0], [1.0]]))[3] if len(runs) > 1 else "one seed: no interval"
+        interval = METHOD if len(runs) > 1 else "one seed: no interval"
         if task == "bandit":
             protocol = (
                 f"CoQL and IDQL, {steps['coql']} gradient steps each (bandit_critic's "

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from confidence import interval_estimate, probability_of_improvement
 from critic_probes import coql_data_weights, data_advantages, weight_concentration
 from navigation_tables import (
     COQL,
@@ -38,9 +39,7 @@ from navigation_tables import (
     NAVIGATION_RESULTS,
     QUICK,
     Variant,
-    interval_estimate,
     missing_runs,
-    probability_of_improvement,
     run_spec,
     short_name,
     train_and_evaluate,

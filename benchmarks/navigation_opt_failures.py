@@ -43,11 +43,11 @@ from typing import Any, NamedTuple
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from confidence import interval_estimate
 from navigation_mode_switching import HESITANT_ABS_Y, diagnose
 from navigation_tables import (
     NAVIGATION_RESULTS,
     QUICK,
-    interval_estimate,
     run_name,
     run_spec,
     short_name,

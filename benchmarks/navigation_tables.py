@@ -69,10 +69,8 @@ import sys
 import tempfile
 import textwrap
 import time
-import warnings
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -88,6 +86,7 @@ from sb3_coql.files import atomic_write_text
 # results_io sits beside this script; its folder is on sys.path when the script runs, not when a test loads the
 # file by path (tests/test_navigation_tables.py).
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from confidence import CONFIDENCE, curve_interval, interval_estimate, probability_of_improvement
 from curves import CurveCallback
 from results_io import DOCS, REPO, RESULTS, code_version, run_metadata, utc_now, write_report
 
@@ -109,9 +108,6 @@ SWEEP_CHUNK_SIZES = (1, 2, 4, 8)
 SWEEP_ETAS = (0.05, 0.2)
 # The tables' mark for a cell without a finished run (an en dash).
 MISSING = "\u2013"
-CONFIDENCE = 0.95
-# Bootstrap resamples of a cell's interval, of every point of a learning curve, and of P(CoQL > IDQL) (slower).
-CELL_REPS = 5000
 # How a budget is read from the curves: a cell's curve has flattened unless the change of its per-seed mean between
 # the last fifth of the budget's evaluations and the fifth before has a 95% interval that excludes 0 *and* is at
 # least a material change (one episode in 20 of success, 5 of return: about one extra step per episode).
@@ -120,8 +116,6 @@ MATERIAL_CHANGE = {"success_rate": 0.05, "mean_return": 5.0}
 # Verdict words (up, down, level) for a curve's last fifth and for a longer budget against a shorter one.
 CURVE_VERDICTS = ("rising", "falling", "flat")
 BUDGET_VERDICTS = ("higher", "lower", "level")
-CURVE_REPS = 2000
-IMPROVEMENT_REPS = 2000
 
 
 @dataclass(frozen=True)
@@ -667,89 +661,6 @@ def run_jobs(jobs: list[dict], workers: int) -> tuple[list[dict], list[str]]:
                 print(f"FAILED {failures[-1]}", flush=True)
             print(f"{done} of {len(jobs)} runs done", flush=True)
     return finished, failures
-
-
-# ----------------------------------------------------------------------------------------------- statistics
-
-
-@contextmanager
-def seeded_global_rng(seed: int = 0):
-    """
-    rliable's bootstraps draw their indices from numpy's global generator (``np.random.choice``), whatever
-    ``random_state`` they are given: seed it for each interval, so that a table is the same whatever was computed
-    before it, and give the caller's state back afterwards.
-    """
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
-
-
-def _rliable():
-    try:
-        from rliable import library, metrics
-    except ImportError as error:
-        raise ImportError(
-            "The navigation tables' intervals come from rliable. Fix: pip install rliable (or pip install -e "
-            '".[benchmarks]").'
-        ) from error
-    return library, metrics
-
-
-def interval_estimate(values: Sequence[float], reps: int = CELL_REPS) -> tuple[float, float | None, float | None]:
-    """
-    Mean over seeds with its 95% stratified-bootstrap interval (rliable, percentile, a fixed generator so that a
-    table is reproducible). One value has no spread to resample: its interval is None.
-
-    :return: (mean, lower, upper)
-    """
-    values = np.asarray(values, dtype=float)
-    if len(values) < 2:
-        return float(values.mean()), None, None
-    mean, lower, upper = curve_interval(values[:, None], reps)
-    return float(mean[0]), float(lower[0]), float(upper[0])
-
-
-def curve_interval(scores: np.ndarray, reps: int = CURVE_REPS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """
-    Mean over runs (axis 0) of every column of ``scores`` (runs x evaluation points) and its 95% stratified-bootstrap
-    interval per column (rliable: the runs are resampled within each column).
-    """
-    scores = np.asarray(scores, dtype=float)
-    if len(scores) < 2:
-        return scores.mean(axis=0), scores.mean(axis=0), scores.mean(axis=0)
-    library, _ = _rliable()
-    with warnings.catch_warnings(), seeded_global_rng():
-        # arch (under rliable) deprecates the RandomState that rliable passes it (and does not draw from).
-        warnings.simplefilter("ignore", FutureWarning)
-        points, intervals = library.get_interval_estimates(
-            {"runs": scores}, lambda runs: np.mean(runs, axis=0), reps=reps,
-            confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(0),
-        )
-    return points["runs"], intervals["runs"][0], intervals["runs"][1]
-
-
-def probability_of_improvement(
-    x: Sequence[float], y: Sequence[float], reps: int = IMPROVEMENT_REPS
-) -> tuple[float, float | None, float | None]:
-    """
-    rliable's P(X > Y): the chance that a seed of X scores above a seed of Y (ties count half), with its 95%
-    bootstrap interval (rliable resamples the seeds of X and of Y independently); no interval below two seeds each.
-    """
-    library, metrics = _rliable()
-    x, y = np.asarray(x, dtype=float)[:, None], np.asarray(y, dtype=float)[:, None]
-    point = float(metrics.probability_of_improvement(x, y))
-    if len(x) < 2 or len(y) < 2:
-        return point, None, None
-    with warnings.catch_warnings(), seeded_global_rng():
-        warnings.simplefilter("ignore", FutureWarning)
-        _, intervals = library.get_interval_estimates(
-            {"x,y": (x, y)}, metrics.probability_of_improvement, reps=reps,
-            confidence_interval_size=CONFIDENCE, random_state=np.random.RandomState(0),
-        )
-    return point, float(intervals["x,y"][0][0]), float(intervals["x,y"][1][0])
 
 
 # ----------------------------------------------------------------------------------------------- report

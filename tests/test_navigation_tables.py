@@ -3,7 +3,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from tests.benchmark_modules import load_benchmark
@@ -156,24 +155,6 @@ def test_a_run_trained_with_another_zoo_config_is_neither_resumed_nor_reused(tmp
     # --report-only on archived runs reports them.
     _, finished = tables.plan_runs([tables.COQL], [DATASET], BUDGET, runs_dir, allow_stale=True)
     assert [run["seed"] for run in finished] == [0]
-
-
-def test_intervals_contain_the_mean_and_probability_of_improvement_orders_seeds():
-    values = [0.2, 0.4, 0.6, 0.8, 1.0]
-    mean, lower, upper = tables.interval_estimate(values)
-    assert mean == pytest.approx(0.6)
-    assert 0.2 < lower < mean < upper < 1.0
-    # Every seed the same: no spread, and one seed has no interval at all.
-    assert tables.interval_estimate([0.5] * 5) == pytest.approx((0.5, 0.5, 0.5))
-    assert tables.interval_estimate([0.3]) == (0.3, None, None)
-    curve_mean, curve_lower, curve_upper = tables.curve_interval(np.array([values, values[::-1]]).T)
-    np.testing.assert_allclose(curve_mean, [0.6, 0.6])
-    assert np.all(curve_lower < curve_mean) and np.all(curve_mean < curve_upper)
-
-    assert tables.probability_of_improvement([5, 6, 7], [1, 2, 3])[0] == pytest.approx(1.0)
-    assert tables.probability_of_improvement([1, 2, 3], [5, 6, 7])[0] == pytest.approx(0.0)
-    point, lower, upper = tables.probability_of_improvement([1, 1, 1], [1, 1, 1])
-    assert point == pytest.approx(0.5) and lower == pytest.approx(0.5) and upper == pytest.approx(0.5)
 
 
 def test_a_curve_is_flat_unless_its_last_fifth_moved_materially_on_every_resample():
