@@ -45,6 +45,7 @@ from navigation_tables import (
     short_name,
 )
 from results_io import run_metadata, write_report
+from sb3_coql.envs.navigation import GOAL_POSITION
 from sb3_coql.files import atomic_write_text
 
 VARIANTS = (Variant("DiffusionBC", "diffusion_bc"), COQL, COQL_FORWARD_WEIGHTS)
@@ -57,7 +58,9 @@ def evaluate(
     model, seed: int, n_action_samples: int | None = None, n_episodes: int = N_EPISODES, deterministic: bool = False
 ) -> dict[str, float]:
     """``n_episodes`` episodes with the stochastic selection (the arg-max if ``deterministic``), over
-    ``n_action_samples`` candidates if given, and where each episode ended."""
+    ``n_action_samples`` candidates if given, where each episode ended, how fast the policy moves (the mean of
+    ||clip(a, -1, 1)||_2 per step: the env moves ``MAX_SPEED`` times that, so a policy slower than its data shows
+    here) and how far from the goal the episodes that ran out of time stopped."""
     import gymnasium as gym
     from stable_baselines3.common.monitor import Monitor
 
@@ -68,11 +71,16 @@ def evaluate(
     if n_action_samples is not None and saved is not None:
         policy.n_action_samples = n_action_samples
     ends: list[str] = []
+    speeds: list[float] = []
+    timeout_distances: list[float] = []
 
     def record_end(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
+        speeds.append(float(np.linalg.norm(np.clip(local_vars["actions"][local_vars["i"]], -1.0, 1.0))))
         if local_vars["done"]:
             info = local_vars["info"]
             ends.append(outcome(info["terminal_observation"], info))
+            if ends[-1] == "timeout":
+                timeout_distances.append(float(np.linalg.norm(info["terminal_observation"] - GOAL_POSITION)))
 
     try:
         env = Monitor(gym.make(ENV_ID))
@@ -90,6 +98,8 @@ def evaluate(
         "mean_collision_step": float(result.lengths[collided].mean()) if collided.any() else None,
         # Where the episodes ended, as navigation_slow_noisy.py classifies them (its OUTCOMES).
         **{f"{name}_rate": ends.count(name) / len(ends) for name in OUTCOMES},
+        "mean_action_norm": float(np.mean(speeds)),
+        "timeout_goal_distance": float(np.mean(timeout_distances)) if timeout_distances else None,
     }
 
 

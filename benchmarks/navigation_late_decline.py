@@ -1,4 +1,5 @@
-"""Why CoQL's stochastic success falls late in the full budget on nav-slow-noisy while its arg-max holds (issue 13).
+"""Why CoQL's stochastic success falls late in the full budget on nav-slow-noisy while its arg-max holds, and why
+it ends below the data on nav-slow, most episodes timing out (issue 13).
 
 At the full budget (30k gradient steps, single actions) CoQL and its no-consistent-critic ablation reach 1.00 success
 somewhere between 14k and 26k steps and end at 0.60-0.98 with the stochastic selection (a softmax over the Q of 50
@@ -9,7 +10,8 @@ tables' own ``train_and_evaluate``, same spec and seed; the probe restores every
 report says whether the curve is the table's run's) and at every evaluation of the curve measures:
 
 - the checkpoint's softmax again, its arg-max and one sample per decision (``n_action_samples=1``: the actor alone,
-  nothing to select), on 20 episodes from one fixed env seed each, with where the episodes ended;
+  nothing to select), on 20 episodes from one fixed env seed each, with where the episodes ended, how fast each moves
+  (mean ||clip(a, -1, 1)||_2 per step, against the data's own) and how far from the goal its time-outs stopped;
 - the softmax's effective number of candidates 1 / sum p^2 and the Q it gives up, max Q - E_p[Q], averaged over a
   fixed set of dataset states, with the spread (std) of Q over each state's candidates;
 - the denoiser's unweighted error ||eps - eps_theta||^2 at t = 1 and averaged over t, on a fixed batch of the data;
@@ -17,6 +19,7 @@ report says whether the curve is the table's run's) and at every evaluation of t
 
     python benchmarks/navigation_late_decline.py                       # CoQL and IDQL, seed 2 (about 1 h on one core)
     python benchmarks/navigation_late_decline.py --only IDQL --seeds 2
+    python benchmarks/navigation_late_decline.py --dataset navigation/slow-v1 --seeds 0   # nav-slow's time-outs
     python benchmarks/navigation_late_decline.py --report-only
 
 Writes ``benchmarks/results/navigation/late_decline.{json,md}`` (runs in ``.../late_decline/runs``, resumable).
@@ -53,6 +56,7 @@ from navigation_tables import (
 )
 from results_io import run_metadata, write_report
 from sb3_coql.common.selection import selection_probabilities
+from sb3_coql.envs.navigation import MAX_SPEED
 from sb3_coql.files import atomic_write_text
 from selection_scale import effective_candidates, probe_scores
 
@@ -158,6 +162,8 @@ MIDDLE_STEPS = (10_000, 20_000)
 LATE_FROM = 26_000
 SUMMARY_COLUMNS = (
     ("softmax (curve)", lambda run, i, probe: run["curve"]["success_rate"][i], ".2f"),
+    ("softmax's time-outs", lambda run, i, probe: probe["softmax"]["timeout_rate"], ".2f"),
+    ("softmax's speed", lambda run, i, probe: probe["softmax"].get("mean_action_norm", np.nan), ".2f"),
     ("arg-max", lambda run, i, probe: probe["argmax"]["success_rate"], ".2f"),
     ("one sample", lambda run, i, probe: probe["one_sample"]["success_rate"], ".2f"),
     ("candidates kept", lambda run, i, probe: probe["effective_candidates"], ".1f"),
@@ -183,7 +189,10 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
         "states the softmax's effective number of candidates 1 / sum p^2 (kept, of N), the Q it gives up against the "
         "arg-max, max Q - E_p[Q], and the std of Q over the candidates (spread); the denoiser's unweighted error at "
         f"t = 1 on {PROBE_BATCH} fixed transitions; for CoQL, Eq. 11's weights' effective sample share (ESS) on "
-        f"{PROBE_BATCH} fixed windows. Written by `benchmarks/navigation_late_decline.py`.",
+        f"{PROBE_BATCH} fixed windows. Speed: the mean of ||clip(a, -1, 1)||_2 per step (the env moves "
+        f"{MAX_SPEED} times that; the data's own on the same {PROBE_BATCH} transitions is given per run), and where an "
+        "evaluation's episodes ran out of time (300 steps), how far from the goal they stopped (mean). "
+        "Written by `benchmarks/navigation_late_decline.py`.",
         "",
         f"**Plateau ({MIDDLE_STEPS[0] // 1000}k-{MIDDLE_STEPS[1] // 1000}k steps) -> late (from {LATE_FROM // 1000}k), "
         "means over the evaluations in each stretch:**",
@@ -197,7 +206,15 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
             middle = stretch_mean(run, value, *MIDDLE_STEPS)
             late = stretch_mean(run, value, LATE_FROM, FULL.steps)
             cells.append("\u2013" if np.isnan(middle) else f"{middle:{fmt}} -> {late:{fmt}}")
-        lines.append(f"| {run['configuration']}, seed {run['seed']} | " + " | ".join(cells) + " |")
+        lines.append(
+            f"| {run['configuration']}, {short_name(run['dataset'])}, seed {run['seed']} | " + " | ".join(cells) + " |"
+        )
+    columns = (
+        "step", "softmax, curve", "softmax", "its ends: " + " / ".join(OUTCOMES[1:]), "arg-max", "one sample",
+        "one sample's ends: " + " / ".join(OUTCOMES[1:]), "kept, of N", "Q given up", "Q spread",
+        "denoising error t = 1 / mean", "ESS", "top 1 %", "speed: softmax / one sample",
+        "time-outs' distance to goal: softmax / one sample",
+    )
     for run in runs:
         final, argmax = run["final"]["stochastic"], run["final"]["argmax"]
         lines += [
@@ -206,18 +223,24 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
             "",
             f"Final (50 episodes): softmax {final['success_rate']:.2f} / {final['mean_return']:.1f}, arg-max "
             f"{argmax['success_rate']:.2f} / {argmax['mean_return']:.1f}. Curve: {same_as_table(run)}. "
-            f"Probe: {run['probe_seconds']:.0f} s.",
+            f"Probe: {run['probe_seconds']:.0f} s."
+            + (f" The data's speed: {run['data_action_norm']:.2f}." if "data_action_norm" in run else ""),
             "",
-            "| step | softmax, curve | softmax | its ends: " + " / ".join(OUTCOMES[1:]) + " | arg-max | one sample "
-            "| one sample's ends: " + " / ".join(OUTCOMES[1:]) + " | kept, of N | Q given up | Q spread "
-            "| denoising error t = 1 / mean | ESS | top 1 % |",
-            "|---" * 12 + "|",
+            "| " + " | ".join(columns) + " |",
+            "|---" * len(columns) + "|",
         ]
         for i, probe in enumerate(run["probes"]):
             weights = probe.get("weights")
 
             def ends(evaluation: dict[str, Any]) -> str:
                 return " / ".join(f"{evaluation[f'{name}_rate']:.2f}" for name in OUTCOMES[1:])
+
+            def speed(evaluation: dict[str, Any]) -> str:
+                return f"{evaluation['mean_action_norm']:.2f}" if "mean_action_norm" in evaluation else "\u2013"
+
+            def distance(evaluation: dict[str, Any]) -> str:
+                value = evaluation.get("timeout_goal_distance")
+                return "\u2013" if value is None else f"{value:.2f}"
 
             lines.append(
                 f"| {probe['gradient_steps']} | {run['curve']['success_rate'][i]:.2f} | "
@@ -228,13 +251,15 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
                 f"{probe['denoising_error_t1']:.3f} / {probe['denoising_error_mean']:.3f} | "
                 + ("\u2013 | \u2013" if weights is None else
                    f"{weights['effective_sample_share']:.2f} | {weights['top1pct_weight_share']:.2f}")
-                + " |"
+                + f" | {speed(probe['softmax'])} / {speed(probe['one_sample'])} | "
+                f"{distance(probe['softmax'])} / {distance(probe['one_sample'])} |"
             )
     return lines
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", default=DATASET, help="a dataset of the single table")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--only", nargs="+", default=list(DEFAULT_VARIANTS), help="variant labels to run")
     parser.add_argument("--report-only", action="store_true")
@@ -245,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if unknown:
         parser.error(f"unknown variants {sorted(unknown)}; choose among {[v.label for v in VARIANTS]}")
     variants = [v for v in VARIANTS if v.label in args.only]
-    missing = [] if args.report_only else missing_runs(runs_dir, variants, [DATASET], args.seeds, FULL.name)
+    missing = [] if args.report_only else missing_runs(runs_dir, variants, [args.dataset], args.seeds, FULL.name)
     for variant, dataset, seed, path in missing:
         probe = DeclineProbe(dataset, seed)
         job = {
@@ -257,6 +282,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         record["train_seconds"] = round(record["train_seconds"] - probe.seconds, 1)
         record["probe_seconds"] = round(probe.seconds, 1)
         record["probes"] = probe.records
+        record["data_action_norm"] = float(np.linalg.norm(np.clip(probe.data[1], -1.0, 1.0), axis=1).mean())
         atomic_write_text(path, json.dumps(record, indent=2) + "\n")
     runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     order = {v.key: i for i, v in enumerate(VARIANTS)}
