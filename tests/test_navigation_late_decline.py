@@ -47,3 +47,30 @@ def test_a_probe_inside_random_state_kept_leaves_the_run_as_it_was(late_decline,
     # The control: without it the same probe changes what the run does next.
     bare_actions, bare_parameters = run("bare")
     assert not (np.array_equal(bare_actions, actions) and th.equal(bare_parameters, parameters))
+
+
+class ConstantPolicy:
+    """A model that sends the same velocity command at every step (what ``evaluate_policy`` needs of one)."""
+
+    def __init__(self, action) -> None:
+        self.action = np.asarray(action, dtype=np.float32)
+        self.policy = object()
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        return np.tile(self.action, (len(observation), 1)), state
+
+
+def test_the_probe_measures_the_speed_sent_to_the_env_and_where_time_outs_stop():
+    import gymnasium as gym
+
+    from sb3_coql.envs.navigation import GOAL_POSITION
+
+    coql_fit = load_benchmark("navigation_coql_fit")
+    start, _ = gym.make(coql_fit.ENV_ID).reset(seed=1000)
+    standing = coql_fit.evaluate(ConstantPolicy([0.0, 0.0]), 0, n_episodes=2)
+    assert standing["timeout_rate"] == 1.0 and standing["mean_action_norm"] == 0.0
+    assert standing["timeout_goal_distance"] == pytest.approx(np.linalg.norm(start - GOAL_POSITION))
+    # The env clips each command to the box before moving: (3, 4) moves as (1, 1), at sqrt(2) per step.
+    clipped = coql_fit.evaluate(ConstantPolicy([3.0, 4.0]), 0, n_episodes=2)
+    assert clipped["mean_action_norm"] == pytest.approx(np.sqrt(2.0))
+    assert clipped["timeout_rate"] == 0.0 and clipped["timeout_goal_distance"] is None
