@@ -91,8 +91,14 @@ def weight_statistics(model, batch) -> dict[str, float]:
                 float(np.corrcoef(log_weight[rows], advantage[rows])[0, 1]) if spread else float("nan")
             ),
         }
+    # Which actions the weights pull the actor towards: the data's speed (mean ||a_0|| per step of a window) under
+    # the weights against its plain mean (a slower weighted mean makes a slower actor).
+    steps_of_window = batch.actions.reshape(len(w), -1, model.action_space.shape[0])
+    speed = th.linalg.vector_norm(steps_of_window.clamp(-1.0, 1.0), dim=-1).mean(dim=1).cpu().numpy()
     return {
         **weight_concentration(w, model.max_weight),
+        "data_speed": float(speed.mean()),
+        "weighted_data_speed": float((w * speed).sum() / w.sum()),
         "data_advantage_std": float(advantage.std()),
         "data_advantage_max": float(advantage.max()),
         "per_step": per_step,

@@ -15,7 +15,8 @@ report says whether the curve is the table's run's) and at every evaluation of t
 - the softmax's effective number of candidates 1 / sum p^2 and the Q it gives up, max Q - E_p[Q], averaged over a
   fixed set of dataset states, with the spread (std) of Q over each state's candidates;
 - the denoiser's unweighted error ||eps - eps_theta||^2 at t = 1 and averaged over t, on a fixed batch of the data;
-- for CoQL, Eq. 11's weights on a fixed batch: effective sample share and the share on the top 1 % of windows.
+- for CoQL, Eq. 11's weights on a fixed batch: effective sample share, the share on the top 1 % of windows, and the
+  data's speed under the weights against its plain mean (which actions the weights pull the actor towards).
 
     python benchmarks/navigation_late_decline.py                       # CoQL and IDQL, seed 2 (about 1 h on one core)
     python benchmarks/navigation_late_decline.py --only IDQL --seeds 2
@@ -213,7 +214,7 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
         "step", "softmax, curve", "softmax", "its ends: " + " / ".join(OUTCOMES[1:]), "arg-max", "one sample",
         "one sample's ends: " + " / ".join(OUTCOMES[1:]), "kept, of N", "Q given up", "Q spread",
         "denoising error t = 1 / mean", "ESS", "top 1 %", "speed: softmax / one sample",
-        "time-outs' distance to goal: softmax / one sample",
+        "time-outs' distance to goal: softmax / one sample", "data speed under Eq. 11's weights (unweighted)",
     )
     for run in runs:
         final, argmax = run["final"]["stochastic"], run["final"]["argmax"]
@@ -238,6 +239,11 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
             def speed(evaluation: dict[str, Any]) -> str:
                 return f"{evaluation['mean_action_norm']:.2f}" if "mean_action_norm" in evaluation else "\u2013"
 
+            def weighted_speed(weights: dict[str, Any] | None) -> str:
+                if weights is None or "weighted_data_speed" not in weights:
+                    return "\u2013"
+                return f"{weights['weighted_data_speed']:.2f} ({weights['data_speed']:.2f})"
+
             def distance(evaluation: dict[str, Any]) -> str:
                 value = evaluation.get("timeout_goal_distance")
                 return "\u2013" if value is None else f"{value:.2f}"
@@ -252,7 +258,7 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
                 + ("\u2013 | \u2013" if weights is None else
                    f"{weights['effective_sample_share']:.2f} | {weights['top1pct_weight_share']:.2f}")
                 + f" | {speed(probe['softmax'])} / {speed(probe['one_sample'])} | "
-                f"{distance(probe['softmax'])} / {distance(probe['one_sample'])} |"
+                f"{distance(probe['softmax'])} / {distance(probe['one_sample'])} | {weighted_speed(weights)} |"
             )
     return lines
 
