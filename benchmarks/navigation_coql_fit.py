@@ -54,6 +54,11 @@ N_EPISODES = 50
 OUTPUT = NAVIGATION_RESULTS / "coql_fit"
 
 
+def step_speeds(actions: np.ndarray) -> np.ndarray:
+    """||clip(a, -1, 1)||_2 of each action (last axis): the env moves ``MAX_SPEED`` times that per step."""
+    return np.linalg.norm(np.clip(actions, -1.0, 1.0), axis=-1)
+
+
 def evaluate(
     model, seed: int, n_action_samples: int | None = None, n_episodes: int = N_EPISODES, deterministic: bool = False
 ) -> dict[str, float]:
@@ -75,7 +80,7 @@ def evaluate(
     timeout_distances: list[float] = []
 
     def record_end(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
-        speeds.append(float(np.linalg.norm(np.clip(local_vars["actions"][local_vars["i"]], -1.0, 1.0))))
+        speeds.append(float(step_speeds(local_vars["actions"][local_vars["i"]])))
         if local_vars["done"]:
             info = local_vars["info"]
             ends.append(outcome(info["terminal_observation"], info))

@@ -33,6 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from confidence import interval_estimate, probability_of_improvement
 from critic_probes import coql_data_weights, data_advantages, weight_concentration
+from navigation_coql_fit import step_speeds
 from navigation_tables import (
     COQL,
     DATASETS,
@@ -93,8 +94,8 @@ def weight_statistics(model, batch) -> dict[str, float]:
         }
     # Which actions the weights pull the actor towards: the data's speed (mean ||a_0|| per step of a window) under
     # the weights against its plain mean (a slower weighted mean makes a slower actor).
-    steps_of_window = batch.actions.reshape(len(w), -1, model.action_space.shape[0])
-    speed = th.linalg.vector_norm(steps_of_window.clamp(-1.0, 1.0), dim=-1).mean(dim=1).cpu().numpy()
+    steps_of_window = batch.actions.reshape(len(w), -1, model.action_space.shape[0]).cpu().numpy()
+    speed = step_speeds(steps_of_window).mean(axis=1)
     return {
         **weight_concentration(w, model.max_weight),
         "data_speed": float(speed.mean()),

@@ -40,7 +40,7 @@ import numpy as np
 import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from navigation_coql_fit import denoising_error, evaluate, fixed_transitions
+from navigation_coql_fit import denoising_error, evaluate, fixed_transitions, step_speeds
 from navigation_coql_stability import weight_statistics
 from navigation_slow_noisy import OUTCOMES
 from navigation_tables import (
@@ -288,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         record["train_seconds"] = round(record["train_seconds"] - probe.seconds, 1)
         record["probe_seconds"] = round(probe.seconds, 1)
         record["probes"] = probe.records
-        record["data_action_norm"] = float(np.linalg.norm(np.clip(probe.data[1], -1.0, 1.0), axis=1).mean())
+        record["data_action_norm"] = float(step_speeds(probe.data[1]).mean())
         atomic_write_text(path, json.dumps(record, indent=2) + "\n")
     runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     order = {v.key: i for i, v in enumerate(VARIANTS)}
