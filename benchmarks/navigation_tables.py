@@ -1032,6 +1032,16 @@ def markdown(report: dict[str, Any], runs: Sequence[dict], variants: Sequence[Va
             "",
             *budget_gain_table(gain["cells"], variants, datasets, "mean_return"),
         ]
+    lines += [
+        "",
+        "**Per dataset**, every measure of a row side by side (the tables above, read by dataset): seeds; the final "
+        "success and return under each method's protocol and under the arg-max, mean [interval]"
+        + (", the change from the shorter budget as in the table above" if report["budget_gain"] else "")
+        + "; the last fifth of the success curve.",
+    ]
+    for dataset in datasets:
+        lines += ["", f"**{short_name(dataset)} at {steps_text(budget['steps'])} steps**", ""]
+        lines += dataset_summary_table(report, variants, dataset)
     if report["table"] == "eta-sweep":
         lines += [
             "",
@@ -1197,26 +1207,74 @@ def budget_gain_table(gains: dict, variants: Sequence[Variant], datasets: Sequen
             if cell is None:
                 row_cells.append(MISSING)
                 continue
-            change = cell[metric]
-            row_cells.append(
-                f"{format(change['shorter'], fmt)} → {format(change['longer'], fmt)}: "
-                f"{format_interval(change, '+' + fmt, change['n'])} {change['verdict']}"
-            )
+            row_cells.append(gain_text(cell[metric], fmt))
         lines.append(f"| {variant.label} | " + " | ".join(row_cells) + " |")
     return lines
 
 
+def gain_text(change: dict[str, Any], fmt: str, with_seeds: bool = True) -> str:
+    """``shorter → longer: change [interval] (seeds) verdict``."""
+    interval = format_interval(change, "+" + fmt, change["n"] if with_seeds else None)
+    return f"{format(change['shorter'], fmt)} → {format(change['longer'], fmt)}: {interval} {change['verdict']}"
+
+
+def late_change_text(change: dict[str, Any] | None, fmt: str) -> str:
+    """``change [interval] verdict``; an en dash without two windows."""
+    return MISSING if change is None else f"{format_interval(change, '+' + fmt)} {change['verdict']}"
+
+
 def late_change_table(cells: dict, variants: Sequence[Variant], datasets: Sequence[str], metric: str) -> list[str]:
     """A row per configuration: the late change of each dataset's curve and its verdict."""
-    fmt = "+" + METRICS[metric][1]
+    fmt = METRICS[metric][1]
     lines = ["| | " + " | ".join(short_name(dataset) for dataset in datasets) + " |"]
     lines.append("|---" * (len(datasets) + 1) + "|")
     for variant in variants:
-        row_cells = []
-        for dataset in datasets:
-            change = cells[variant.label][dataset][f"late_change_{metric}"]
-            row_cells.append(MISSING if change is None else f"{format_interval(change, fmt)} {change['verdict']}")
+        changes = (cells[variant.label][dataset][f"late_change_{metric}"] for dataset in datasets)
+        row_cells = [late_change_text(change, fmt) for change in changes]
         lines.append(f"| {variant.label} | " + " | ".join(row_cells) + " |")
+    return lines
+
+
+def steps_text(steps: int) -> str:
+    """30000 -> ``30k``; a count that is not whole thousands as it is."""
+    return f"{steps // 1000}k" if steps >= 1000 and steps % 1000 == 0 else str(steps)
+
+
+def dataset_summary_table(report: dict[str, Any], variants: Sequence[Variant], dataset: str) -> list[str]:
+    """
+    One dataset's every measure, a row per configuration (demonstrations first): seeds, the protocol's final success
+    and return, the arg-max's, the change from the shorter budget's runs of the same seeds (where the report has
+    them) and the last fifth of the curve, the columns the README reads a dataset by.
+    """
+    cells, demo, gain = report["cells"], report["demonstrations"][dataset], report["budget_gain"]
+    steps = steps_text(report["budget"]["steps"])
+    columns = ["seeds", "success", "return", "success, arg-max", "return, arg-max"]
+    if gain:
+        columns.append(f"{steps_text(gain['shorter_steps'])} → {steps}, success (return)")
+    columns.append("last fifth")
+    lines = [f"| {short_name(dataset)}, {steps} steps | " + " | ".join(columns) + " |"]
+    lines.append("|---" * (len(columns) + 1) + "|")
+    if demo is not None:
+        demo_cells = ["", f"{demo['success_rate']:.2f}", f"{demo['mean_return']:.1f} ± {demo['std_return']:.1f}"]
+        lines.append("| demonstrations | " + " | ".join(demo_cells + [""] * (len(columns) - 3)) + " |")
+    for variant in variants:
+        cell = cells[variant.label][dataset]
+        row = [
+            str(len(cell["seeds"])) if cell["seeds"] else MISSING,
+            format_interval(cell["protocol_success_rate"], ".2f"),
+            format_interval(cell["protocol_mean_return"], ".1f"),
+            format_interval(cell["comparison_success_rate"], ".2f"),
+            format_interval(cell["comparison_mean_return"], ".1f"),
+        ]
+        if gain:
+            change = gain["cells"][variant.label][dataset]
+            row.append(
+                MISSING if change is None
+                else f"{gain_text(change['success_rate'], '.2f', False)} "
+                f"({format_interval(change['mean_return'], '+.1f')} {change['mean_return']['verdict']})"
+            )
+        row.append(late_change_text(cell["late_change_success_rate"], ".2f"))
+        lines.append(f"| {variant.label} | " + " | ".join(row) + " |")
     return lines
 
 

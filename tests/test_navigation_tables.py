@@ -240,9 +240,26 @@ def test_a_longer_budget_is_read_against_the_shorter_budgets_runs_of_the_same_se
     text = output.with_suffix(".md").read_text()
     assert "**Has the quick budget converged?** Final evaluation (each method's protocol) at 10 steps" in text
     assert lines[2] in text
+    # The per-dataset table puts a row's every measure side by side, the shorter budget's change among them.
+    per_dataset = text[text.index("**nav-noisy at 20 steps**"):].splitlines()[2:6]
+    assert per_dataset[0] == (
+        "| nav-noisy, 20 steps | seeds | success | return | success, arg-max | return, arg-max "
+        "| 10 → 20, success (return) | last fifth |"
+    )
+    assert per_dataset[2] == "| demonstrations |  | 0.70 | -50.0 ± 20.0 |  |  |  |  |"
+    idql_cells = per_dataset[3].split(" | ")
+    assert idql_cells[:2] == ["| IDQL", "4"] and idql_cells[2].startswith("0.91 [")
+    assert idql_cells[3] == "-40.0 [-40.0, -40.0]" and idql_cells[5] == "-150.0 [-150.0, -150.0]"
+    assert idql_cells[6].startswith("0.25 → 0.90: +0.65 [+") and idql_cells[6].endswith(
+        "] higher (+60.0 [+60.0, +60.0] higher)"
+    )
+    assert idql_cells[7] == f"{tables.MISSING} |"
     without = tables.write_outputs("single", longer, [idql], [DATASET], budget, output, figure, extra)
     assert without["budget_gain"] is None
-    assert "Has the quick budget converged" not in output.with_suffix(".md").read_text()
+    text = output.with_suffix(".md").read_text()
+    assert "Has the quick budget converged" not in text
+    header = "| nav-noisy, 20 steps | seeds | success | return | success, arg-max | return, arg-max | last fifth |"
+    assert header in text
 
 
 def test_the_successful_episodes_return_leaves_the_failures_out():
