@@ -1,5 +1,6 @@
 """Why CoQL's stochastic success falls late in the full budget on nav-slow-noisy while its arg-max holds, and why
-it ends below the data on nav-slow, most episodes timing out (issue 13).
+it ends below the data on nav-slow, most episodes timing out, and why DiffusionQL's seed 3 on nav-noisy fell from
+1.00 to 0.00 at 24k-28k and came back at 30k (issue 13).
 
 At the full budget (30k gradient steps, single actions) CoQL and its no-consistent-critic ablation reach 1.00 success
 somewhere between 14k and 26k steps and end at 0.60-0.98 with the stochastic selection (a softmax over the Q of 50
@@ -16,11 +17,15 @@ report says whether the curve is the table's run's) and at every evaluation of t
   fixed set of dataset states, with the spread (std) of Q over each state's candidates;
 - the denoiser's unweighted error ||eps - eps_theta||^2 at t = 1 and averaged over t, on a fixed batch of the data;
 - for CoQL, Eq. 11's weights on a fixed batch: effective sample share, the share on the top 1 % of windows, and the
-  data's speed under the weights against its plain mean (which actions the weights pull the actor towards).
+  data's speed under the weights against its plain mean (which actions the weights pull the actor towards);
+- for DiffusionQL and EDP, what their actor's Q term climbs: on the fixed transitions, the critic's twin-min Q of the
+  data's actions, of one sample of the actor and of its EMA copy (which samples the critic's targets), the share of
+  states where the actor's sample out-scores the data's action, and the sample's speed.
 
     python benchmarks/navigation_late_decline.py                       # CoQL and IDQL, seed 2 (about 1 h on one core)
     python benchmarks/navigation_late_decline.py --only IDQL --seeds 2
     python benchmarks/navigation_late_decline.py --dataset navigation/slow-v1 --seeds 0   # nav-slow's time-outs
+    python benchmarks/navigation_late_decline.py --dataset navigation/noisy-v1 --only DiffusionQL --seeds 3
     python benchmarks/navigation_late_decline.py --report-only
 
 Writes ``benchmarks/results/navigation/late_decline.{json,md}`` (runs in ``.../late_decline/runs``, resumable).
@@ -50,19 +55,23 @@ from navigation_tables import (
     FULL,
     IDQL,
     NAVIGATION_RESULTS,
+    Q_GRADIENT,
     missing_runs,
     run_spec,
     short_name,
     train_and_evaluate,
 )
 from results_io import run_metadata, write_report
+from sb3_coql.common.buffers import scale_actions
+from sb3_coql.common.critics import twin_q_min
 from sb3_coql.common.selection import selection_probabilities
+from sb3_coql.diffusion_ql import DiffusionQL
 from sb3_coql.envs.navigation import MAX_SPEED
 from sb3_coql.files import atomic_write_text
 from selection_scale import effective_candidates, probe_scores
 
 DATASET = "navigation/slow-noisy-v1"
-VARIANTS = (COQL, COQL_NO_CONSISTENT_CRITIC, IDQL)
+VARIANTS = (COQL, COQL_NO_CONSISTENT_CRITIC, IDQL, *Q_GRADIENT)
 DEFAULT_VARIANTS = (COQL.label, IDQL.label)
 # Seed 2: CoQL's run in the table falls furthest there (1.00 at 18k, 0.60 at the end); IDQL's ends at 1.00.
 SEEDS = (2,)
@@ -105,6 +114,30 @@ def selection_sharpness(model, observations: np.ndarray) -> dict[str, float]:
     }
 
 
+def q_gradient_statistics(model: DiffusionQL, observations: np.ndarray, actions: np.ndarray) -> dict[str, float]:
+    """What a Q-gradient actor (DiffusionQL, EDP) climbs, on fixed transitions: the critic's twin-min Q of the data's
+    actions, of one sample of the actor (its full chain, as the actor's Q term draws it) and of the EMA actor (which
+    samples the critic's targets), the share of states where the actor's sample out-scores the data's action, and
+    that sample's speed. A critic that drifts, or an actor that leaves the data for what the critic over-rates,
+    shows here."""
+    policy = model.policy
+    generator = th.Generator(device=model.device).manual_seed(2025)
+    with th.no_grad():
+        features = policy.observation_features(th.as_tensor(observations, device=model.device))
+        data_actions = th.as_tensor(scale_actions(actions, model.action_space), device=model.device)
+        sampled = policy.schedule.sample(policy.actor, features, policy.action_dim, generator)
+        q_data = twin_q_min(policy.critic, features, data_actions)
+        q_actor = twin_q_min(policy.critic, features, sampled)
+        q_ema_actor = twin_q_min(policy.critic, features, policy.sample_target_actions(features, generator))
+    return {
+        "q_data": float(q_data.mean()),
+        "q_actor": float(q_actor.mean()),
+        "q_ema_actor": float(q_ema_actor.mean()),
+        "actor_above_data": float((q_actor > q_data).float().mean()),
+        "actor_speed": float(step_speeds(sampled.cpu().numpy()).mean()),
+    }
+
+
 class DeclineProbe:
     """A ``train_and_evaluate`` probe: the measurements of the module docstring at every evaluation of the curve."""
 
@@ -144,6 +177,8 @@ class DeclineProbe:
                 statistics = weight_statistics(model, self.window_batch)
                 statistics.pop("per_step")
                 record["weights"] = statistics
+            if isinstance(model, DiffusionQL):
+                record["critic"] = q_gradient_statistics(model, observations, actions)
         self.seconds += time.perf_counter() - start
         self.records.append(record)
 
@@ -172,6 +207,8 @@ SUMMARY_COLUMNS = (
     ("Q spread", lambda run, i, probe: probe["q_spread"], ".2f"),
     ("denoising error, t = 1", lambda run, i, probe: probe["denoising_error_t1"], ".3f"),
     ("weights' ESS", lambda run, i, probe: probe.get("weights", {}).get("effective_sample_share", np.nan), ".2f"),
+    ("Q of the data's actions", lambda run, i, probe: probe.get("critic", {}).get("q_data", np.nan), ".1f"),
+    ("Q of an actor sample", lambda run, i, probe: probe.get("critic", {}).get("q_actor", np.nan), ".1f"),
 )
 
 
@@ -215,6 +252,7 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
         "one sample's ends: " + " / ".join(OUTCOMES[1:]), "kept, of N", "Q given up", "Q spread",
         "denoising error t = 1 / mean", "ESS", "top 1 %", "speed: softmax / one sample",
         "time-outs' distance to goal: softmax / one sample", "data speed under Eq. 11's weights (unweighted)",
+        "Q: data / actor sample / EMA actor sample", "actor sample above data", "actor sample's speed",
     )
     for run in runs:
         final, argmax = run["final"]["stochastic"], run["final"]["argmax"]
@@ -248,6 +286,14 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
                 value = evaluation.get("timeout_goal_distance")
                 return "\u2013" if value is None else f"{value:.2f}"
 
+            def critic(statistics: dict[str, Any] | None) -> str:
+                if statistics is None:
+                    return "\u2013 | \u2013 | \u2013"
+                return (
+                    f"{statistics['q_data']:.2f} / {statistics['q_actor']:.2f} / {statistics['q_ema_actor']:.2f} | "
+                    f"{statistics['actor_above_data']:.2f} | {statistics['actor_speed']:.2f}"
+                )
+
             lines.append(
                 f"| {probe['gradient_steps']} | {run['curve']['success_rate'][i]:.2f} | "
                 f"{probe['softmax']['success_rate']:.2f} | {ends(probe['softmax'])} | "
@@ -258,7 +304,8 @@ def report(runs: Sequence[dict[str, Any]]) -> list[str]:
                 + ("\u2013 | \u2013" if weights is None else
                    f"{weights['effective_sample_share']:.2f} | {weights['top1pct_weight_share']:.2f}")
                 + f" | {speed(probe['softmax'])} / {speed(probe['one_sample'])} | "
-                f"{distance(probe['softmax'])} / {distance(probe['one_sample'])} | {weighted_speed(weights)} |"
+                f"{distance(probe['softmax'])} / {distance(probe['one_sample'])} | {weighted_speed(weights)} | "
+                f"{critic(probe.get('critic'))} |"
             )
     return lines
 
