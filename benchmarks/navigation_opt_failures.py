@@ -48,6 +48,7 @@ from navigation_mode_switching import HESITANT_ABS_Y, diagnose
 from navigation_tables import (
     NAVIGATION_RESULTS,
     QUICK,
+    Budget,
     run_name,
     run_spec,
     short_name,
@@ -104,21 +105,23 @@ def execution_rules(policy) -> list[Rule]:
     return rules
 
 
-def trained_model(table: str, label: str, seed: int, model_dir: Path, dataset: str = DATASET) -> tuple[Any, bool]:
-    """The table's run of (``label``, seed) on ``dataset`` trained again and kept, and whether its curve and 50
-    final episodes are the table's own."""
+def trained_model(
+    table: str, label: str, seed: int, model_dir: Path, dataset: str = DATASET, budget: Budget = QUICK
+) -> tuple[Any, bool]:
+    """The table's run of (``label``, seed) on ``dataset`` at ``budget`` trained again and kept, and whether its
+    curve and 50 final episodes are the table's own."""
     from sb3_coql import ALGORITHMS
 
     variant = table_variant(table, label)
-    name = run_name(variant, dataset, seed, QUICK.name)
+    name = run_name(variant, dataset, seed, budget.name)
     # The run's record beside its model: the same as the table's committed run, so a cache, not a result.
     path = model_dir / table / name
     model_path = path.with_suffix(".zip")
     if not (path.exists() and model_path.exists()):
         path.parent.mkdir(parents=True, exist_ok=True)
         job = {
-            "spec": run_spec(variant, dataset, seed, QUICK), "label": label, "key": variant.key,
-            "budget": QUICK.name, "path": str(path), "device": "cpu", "model_path": str(model_path),
+            "spec": run_spec(variant, dataset, seed, budget), "label": label, "key": variant.key,
+            "budget": budget.name, "path": str(path), "device": "cpu", "model_path": str(model_path),
         }
         train_and_evaluate(job)
     record = json.loads(path.read_text())
