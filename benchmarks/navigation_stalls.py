@@ -26,9 +26,8 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from confidence import interval_estimate
 from navigation_opt_failures import table_variant, trained_model
-from navigation_tables import FULL, NAVIGATION_RESULTS, QUICK, short_name
+from navigation_tables import FULL, NAVIGATION_RESULTS, QUICK, format_interval, interval_cell, short_name
 from results_io import run_metadata, write_report
 from sb3_coql.datasets.navigation import navigation_env_id
 
@@ -37,7 +36,6 @@ BUDGETS = {budget.name: budget for budget in (QUICK, FULL)}
 SEEDS = (0, 1, 2, 3, 4)
 TAIL_STEPS = 100
 OUTPUT = NAVIGATION_RESULTS / "stalls"
-MISSING = "\u2013"
 
 
 def nearest_distance(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -110,14 +108,9 @@ def row_key(row: dict[str, Any]) -> tuple[str, str, str, int]:
     return row["dataset"], row["model"], row["budget"], row["seed"]
 
 
-def cell(rows: Sequence[dict[str, Any]], key: str, digits: int = 3) -> str:
+def cell(rows: Sequence[dict[str, Any]], key: str) -> str:
     """Mean over the seeds that have ``key`` [95% interval]."""
-    values = [row[key] for row in rows if key in row]
-    if not values:
-        return MISSING
-    mean, low, high = interval_estimate(list(values))
-    interval = "" if low is None else f" [{low:.{digits}f}, {high:.{digits}f}]"
-    return f"{mean:.{digits}f}{interval}"
+    return format_interval(interval_cell(row.get(key) for row in rows), ".3f")
 
 
 def report(rows: Sequence[dict[str, Any]]) -> list[str]:
