@@ -55,7 +55,7 @@ from navigation_tables import (
     table_variants,
     train_and_evaluate,
 )
-from results_io import run_metadata, write_report
+from results_io import merged_rows, run_metadata, write_report
 from sb3_coql.datasets.navigation import navigation_env_id
 
 DATASET = "navigation/opt-v2"
@@ -200,16 +200,10 @@ def row_key(row: dict[str, Any]) -> tuple[str, str, int, str]:
     return row["dataset"], row["model"], row["seed"], row["rule"]
 
 
-def saved_rows(output: Path) -> list[dict[str, Any]]:
-    results = output.with_suffix(".json")
-    return json.loads(results.read_text())["rows"] if results.exists() else []
-
-
 def write_rows(output: Path, rows: Sequence[dict[str, Any]], n_episodes: int, echo: bool) -> list[dict[str, Any]]:
     """Write the rows on disk with ``rows`` added (replacing the same model, seed and rule), so that two invocations
     (one per core, different models) each keep the other's rows; returns what was written."""
-    added = {row_key(row) for row in rows}
-    merged = [row for row in saved_rows(output) if row_key(row) not in added] + list(rows)
+    merged = merged_rows(output, rows, row_key)
     write_report({**run_metadata("navigation_opt_failures"), "rows": merged}, output, report(merged, n_episodes),
                  echo=echo)
     return merged
@@ -224,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--model-dir", default=os.path.expanduser("~/.cache/sb3_coql/opt_failures"))
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
-    done = {row_key(row) for row in saved_rows(OUTPUT)}
+    done = {row_key(row) for row in merged_rows(OUTPUT, [], row_key)}
     rows: list[dict[str, Any]] = []
     models = [(table, label) for table, label in MODELS if args.only is None or f"{table}/{label}" in args.only]
     for table, label in [] if args.report_only else models:

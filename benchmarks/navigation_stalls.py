@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from navigation_opt_failures import table_variant, trained_model
 from navigation_tables import FULL, NAVIGATION_RESULTS, QUICK, format_interval, interval_cell, short_name
-from results_io import run_metadata, write_report
+from results_io import merged_rows, run_metadata, write_report
 from sb3_coql.datasets.navigation import navigation_env_id
 
 MODELS = (("chunked", "Filtered BC, top 10%"),)
@@ -134,7 +134,6 @@ def report(rows: Sequence[dict[str, Any]]) -> list[str]:
     for dataset, model, budget in keys:
         group = sorted((r for r in rows if (r["dataset"], r["model"], r["budget"]) == (dataset, model, budget)),
                        key=lambda r: r["seed"])
-
         lines.append(
             f"| {short_name(dataset)} | {model} | {budget} | {', '.join(str(r['seed']) for r in group)} | "
             f"{sum(r['reproduced'] for r in group)} of {len(group)} | "
@@ -144,8 +143,8 @@ def report(rows: Sequence[dict[str, Any]]) -> list[str]:
             f"{cell(group, 'stall_action_norm')} | {cell(group, 'stall_to_training_data')} | "
             f"{cell(group, 'stall_to_dataset')} | {cell(group, 'success_states_to_training_data')} |"
         )
-    lines += ["", "**Stalled places per seed** (x, y; the start is (-0.7, 0), the goal (0.7, 0), the wall at x = 0)"]
-    lines.append("")
+    lines += ["", "**Stalled places per seed** (x, y; the start is (-0.7, 0), the goal (0.7, 0), the wall at x = 0)",
+              ""]
     for row in sorted(rows, key=row_key):
         places = row.get("stall_places", [])
         shown = "; ".join(f"({x:+.2f}, {y:+.2f})" for x, y in places[:12]) + (" ..." if len(places) > 12 else "")
@@ -154,17 +153,9 @@ def report(rows: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def saved_rows(output: Path) -> list[dict[str, Any]]:
-    import json
-
-    results = output.with_suffix(".json")
-    return json.loads(results.read_text())["rows"] if results.exists() else []
-
-
 def write_rows(output: Path, rows: Sequence[dict[str, Any]], echo: bool) -> list[dict[str, Any]]:
     """Write the rows with ``rows`` added (replacing the same dataset, model, budget and seed)."""
-    added = {row_key(row) for row in rows}
-    merged = [row for row in saved_rows(output) if row_key(row) not in added] + list(rows)
+    merged = merged_rows(output, rows, row_key)
     write_report({**run_metadata("navigation_stalls"), "rows": merged}, output, report(merged), echo=echo)
     return merged
 

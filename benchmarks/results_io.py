@@ -14,7 +14,7 @@ import json
 import os
 import platform
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
@@ -158,3 +158,12 @@ def write_report(
     if echo:
         print(text, end="")
     return json_path, markdown_path
+
+
+def merged_rows(output: str | Path, rows: Sequence[dict[str, Any]], key: Callable[[dict], Hashable]) -> list[dict]:
+    """The rows of the report ``<output>.json`` (none if absent) with ``rows`` added, each replacing the saved row
+    of the same ``key``: so that invocations that measure different rows (one per core) each keep the other's."""
+    results = Path(output).with_suffix(".json")
+    saved = json.loads(results.read_text())["rows"] if results.exists() else []
+    added = {key(row) for row in rows}
+    return [row for row in saved if key(row) not in added] + list(rows)

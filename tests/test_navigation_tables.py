@@ -515,7 +515,7 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     failures.write_rows(output, [row(0, 0, 0), row(1, 2, 2)], 100, echo=False)
     written = failures.write_rows(output, [row(2, 0, 0), {**row(1, 2, 2), "failures": 3}], 100, echo=False)
     assert [(item["seed"], item["failures"]) for item in written] == [(0, 0), (2, 0), (1, 3)]
-    assert failures.saved_rows(output) == written
+    assert json.loads(output.with_suffix(".json").read_text())["rows"] == written
 
     lines = failures.report([row(0, 0, 0), row(1, 2, 2), row(2, 0, 0)], 100)
     line = next(line for line in lines if line.startswith("| nav-opt | BC, chunked"))
