@@ -16,14 +16,17 @@ chosen actions head for, and how decisively the first action does (``navigation_
   chunk's unexecuted actions), for chunked models that select among candidates;
 - the densest of N samples (``deterministic=True``), for models without a critic: the sample with the most
   neighbours among ``n_action_samples``, never one between the two slits' modes;
-- for models with a critic: the arg-max over Q (``deterministic=True``), and both selections among the densest
+- for models with a critic: the arg-max over Q (``deterministic=True``), both selections among the densest
   half of the candidates (``density_keep_fraction`` 0.5), so that the critic never scores an action between the
-  modes.
+  modes, and one sample with no selection (the actor alone), which says whether a failure is the actor's or the
+  critic's ranking.
 
     python benchmarks/navigation_opt_failures.py                 # the models below, seeds 0-4
     python benchmarks/navigation_opt_failures.py --only chunked/BC single/DiffusionBC   # the committed report's
     python benchmarks/navigation_opt_failures.py --report-only
     python benchmarks/navigation_opt_failures.py --only single/IDQL --dataset navigation/noisy-v1   # a control
+    python benchmarks/navigation_opt_failures.py --only chunked/CoQL chunked/IDQL --dataset navigation/slow-noisy-v1 \
+        --budget full --seeds 0 1 --n-episodes 100   # chunked CoQL's crashes on nav-slow-noisy at 30k
 
 ``--dataset`` plays the tables' runs on another dataset (one whose table runs are committed) with the same rules:
 the control for a rule that helps on nav-opt, where improving on the data may need the rare candidates.
@@ -46,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from confidence import interval_estimate
 from navigation_mode_switching import HESITANT_ABS_Y, diagnose
 from navigation_tables import (
+    FULL,
     NAVIGATION_RESULTS,
     QUICK,
     Budget,
@@ -66,6 +70,7 @@ COHERENT_KEEP_FRACTION = 0.25
 DENSITY_KEEP_FRACTION = 0.5
 OUTPUT = NAVIGATION_RESULTS / "opt_failures"
 MISSING = "\u2013"
+BUDGETS = {budget.name: budget for budget in (QUICK, FULL)}
 
 
 def table_variant(table: str, label: str):
@@ -81,6 +86,8 @@ class Rule(NamedTuple):
     coherence_keep_fraction: float = 1.0
     deterministic: bool = False
     density_keep_fraction: float = 1.0
+    # None: the policy's own number of candidates.
+    n_action_samples: int | None = None
 
 
 def execution_rules(policy) -> list[Rule]:
@@ -99,6 +106,8 @@ def execution_rules(policy) -> list[Rule]:
             Rule("arg-max", k, deterministic=True),
             Rule(densest, k, density_keep_fraction=DENSITY_KEEP_FRACTION),
             Rule(f"{densest}, arg-max", k, deterministic=True, density_keep_fraction=DENSITY_KEEP_FRACTION),
+            # The actor's own distribution, no selection: is a failure the actor's or the critic's ranking?
+            Rule("one sample (the actor alone)", k, n_action_samples=1),
         ]
     if not policy.use_critic:
         rules.append(Rule(f"densest of {policy.n_action_samples} samples", k, deterministic=True))
@@ -140,7 +149,7 @@ def play(model, rule: Rule, n_episodes: int, seed: int, dataset: str = DATASET) 
     policy.n_action_steps, policy.density_keep_fraction = rule.n_action_steps, rule.density_keep_fraction
     try:
         return diagnose(
-            model, rule.deterministic, n_episodes, seed, None, None,
+            model, rule.deterministic, n_episodes, seed, rule.n_action_samples, None,
             coherence_keep_fraction=rule.coherence_keep_fraction, env_id=navigation_env_id(dataset),
         )
     finally:
@@ -156,8 +165,8 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         for name, count in episodes.items()
     )
     lines = [
-        f"{datasets}: the tables' quick runs trained again (10,000 gradient steps, the zoo settings; env seeds "
-        "1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
+        f"{datasets}: the tables' quick runs trained again (10,000 gradient steps, the zoo settings; a model named "
+        "with its steps is the full budget's run; env seeds 1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
         "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
         "before. Failure rate: pooled over the seeds' episodes; interval over seeds (rliable).",
         "",
@@ -196,6 +205,11 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
     return lines
 
 
+def model_name(table: str, label: str, budget: Budget) -> str:
+    """A model's name in the report: its row and table, and the budget where it is not the quick one."""
+    return f"{label}, {table}" + ("" if budget is QUICK else f", {budget.steps // 1000}k steps")
+
+
 def row_key(row: dict[str, Any]) -> tuple[str, str, int, str]:
     return row["dataset"], row["model"], row["seed"], row["rule"]
 
@@ -212,25 +226,29 @@ def write_rows(output: Path, rows: Sequence[dict[str, Any]], n_episodes: int, ec
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
-    parser.add_argument("--only", nargs="+", default=None, help="models to run, as 'table/row' (e.g. chunked/BC)")
+    parser.add_argument(
+        "--only", nargs="+", default=None, help="models to run, as 'table/row' (e.g. chunked/BC; any row of the tables)"
+    )
     parser.add_argument("--n-episodes", type=int, default=200)
     parser.add_argument("--dataset", default=DATASET, help="the tables' dataset whose runs are played")
+    parser.add_argument("--budget", choices=list(BUDGETS), default=QUICK.name, help="the tables' runs at this budget")
     parser.add_argument("--model-dir", default=os.path.expanduser("~/.cache/sb3_coql/opt_failures"))
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     done = {row_key(row) for row in merged_rows(OUTPUT, [], row_key)}
     rows: list[dict[str, Any]] = []
-    models = [(table, label) for table, label in MODELS if args.only is None or f"{table}/{label}" in args.only]
+    models = MODELS if args.only is None else [tuple(model.split("/", 1)) for model in args.only]
+    budget = BUDGETS[args.budget]
     for table, label in [] if args.report_only else models:
         for seed in args.seeds:
-            name = f"{label}, {table}"
-            model, reproduced = trained_model(table, label, seed, Path(args.model_dir), args.dataset)
+            name = model_name(table, label, budget)
+            model, reproduced = trained_model(table, label, seed, Path(args.model_dir), args.dataset, budget)
             for rule in execution_rules(model.policy):
                 if (args.dataset, name, seed, rule.name) in done:
                     continue
                 row = {
                     "model": name, "table": table, "configuration": label, "dataset": args.dataset, "seed": seed,
-                    "rule": rule.name,
+                    "budget": budget.name, "rule": rule.name,
                     **{key: value for key, value in rule._asdict().items() if key != "name"},
                     "n_episodes": args.n_episodes, "reproduced": reproduced,
                     **play(model, rule, args.n_episodes, seed, args.dataset),

@@ -489,16 +489,19 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     chunked_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
     assert [rule.name for rule in failures.execution_rules(chunked_critic.policy)] == [
         "table's rule", "whole chunks (k = 4)", "coherent 0.25", "arg-max", "densest 0.5", "densest 0.5, arg-max",
+        "one sample (the actor alone)",
     ]
-    assert [rule[3:] for rule in failures.execution_rules(chunked_critic.policy)[-3:]] == [
-        (True, 1.0), (False, 0.5), (True, 0.5),
+    assert [rule[3:] for rule in failures.execution_rules(chunked_critic.policy)[-4:]] == [
+        (True, 1.0, None), (False, 0.5, None), (True, 0.5, None), (False, 1.0, 1),
     ]
     assert [rule[1:4] for rule in failures.execution_rules(chunked_bc.policy)] == [
         (2, 1.0, False), (4, 1.0, False), (2, 1.0, True),
     ]
     assert failures.execution_rules(single_bc.policy) == [
-        ("table's rule", 1, 1.0, False, 1.0), ("densest of 50 samples", 1, 1.0, True, 1.0),
+        ("table's rule", 1, 1.0, False, 1.0, None), ("densest of 50 samples", 1, 1.0, True, 1.0, None),
     ]
+    assert failures.model_name("chunked", "CoQL", failures.FULL) == "CoQL, chunked, 30k steps"
+    assert failures.model_name("single", "IDQL", failures.QUICK) == "IDQL, single"
 
     def row(seed, n_failures, with_switch):
         return {
@@ -523,3 +526,26 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     assert cells[2:4] == ["3", "3 of 3"]
     assert cells[4].startswith("0.007 [") and cells[4].endswith("(2 of 300)")
     assert cells[5:10] == ["0, 2, 0", "2", "2 of 2", "2 of 2 / 3 of 298", "2 of 2 / 0 of 298"]
+
+
+def test_the_actor_alone_rule_plays_one_candidate_and_restores_the_policy():
+    import gymnasium as gym
+
+    from sb3_coql import CoQL
+
+    failures = load_benchmark("navigation_opt_failures")
+    env = gym.make("sb3_coql/Navigation-v1")
+    model = CoQL("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2, seed=0)
+    alone = next(rule for rule in failures.execution_rules(model.policy) if rule.n_action_samples == 1)
+    sampled = []
+    original = model.policy.select_action
+
+    def counting(features, candidates, deterministic, generator):
+        sampled.append(candidates.shape[1])
+        return original(features, candidates, deterministic, generator)
+
+    model.policy.select_action = counting
+    played = failures.play(model, alone, 2, seed=0)
+    # No candidates to rank: nothing recorded about the chosen chunk against the others.
+    assert set(sampled) == {1} and played["mean_abs_y_chosen"] is None
+    assert model.policy.n_action_samples == 50
