@@ -166,9 +166,10 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
     )
     lines = [
         f"{datasets}: the tables' quick runs trained again (10,000 gradient steps, the zoo settings; a model named "
-        "with its steps is the full budget's run; env seeds 1000 + seed + episode). A replan before the wall (x < -0.1, |y| < 0.4) heads for the slit of the sign of "
-        "its chosen actions' summed y; an episode switches when a replan heads for the other slit than the one "
-        "before. Failure rate: pooled over the seeds' episodes; interval over seeds (rliable).",
+        "with its steps is the full budget's run; env seeds 1000 + seed + episode). A replan before the wall "
+        "(x < -0.1, |y| < 0.4) heads for the slit of the sign of its chosen actions' summed y; an episode switches "
+        "when a replan heads for the other slit than the one before. Failure rate: pooled over the seeds' episodes; "
+        "interval over seeds (rliable).",
         "",
         "**Failures, by model and execution rule**",
         "",
