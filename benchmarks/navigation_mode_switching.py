@@ -121,6 +121,7 @@ def diagnose(
     chosen_abs_y: list[float] = []
     candidate_abs_y: list[float] = []
     between_slits = 0  # episodes ending on the wall between the slits (|y| below the slits' inner edges)
+    timed_out = 0  # episodes ending at the time limit, neither at the goal nor on an obstacle
     # |y| of each episode's first action: the data's is 1 (straight at a slit) on nav-opt, whichever slit.
     first_abs_y: list[float] = []
     for episode in range(n_episodes):
@@ -156,6 +157,7 @@ def diagnose(
             total += float(reward)
             done = terminated or truncated
         between_slits += bool(info["collision"]) and abs(obs[1]) < min(abs(y) for y in SLIT_CENTERS_Y) - SLIT_WIDTH / 2
+        timed_out += not (info["collision"] or info["is_success"])
         successes.append(bool(info["is_success"]))
         returns.append(total)
         switches_per_episode.append(int(np.sum(np.diff(modes) != 0)))
@@ -177,6 +179,7 @@ def diagnose(
         "failures_with_a_hesitant_start": int((hesitant_start & ~succeeded).sum()),
         "successes_with_a_hesitant_start": int((hesitant_start & succeeded).sum()),
         "share_hitting_wall_between_slits": between_slits / n_episodes,
+        "failures_at_the_time_limit": timed_out,
         "mean_abs_y_chosen": float(np.mean(chosen_abs_y)) if chosen_abs_y else None,
         "mean_abs_y_candidates": float(np.mean(candidate_abs_y)) if candidate_abs_y else None,
         "replans_choosing_a_slit_after_the_first": replans,

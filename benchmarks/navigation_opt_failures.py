@@ -174,11 +174,10 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         "**Failures, by model and execution rule**",
         "",
         "| dataset | model | rule | seeds | same model as the table's run | failure rate | failures per seed | "
-        "seeds without a "
-        "failure | failures ending between the slits | failed / successful episodes with a switch | failed / "
-        f"successful episodes starting hesitantly (first action's abs(y) < {HESITANT_ABS_Y:g}) | switches per "
-        "episode | return |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "seeds without a failure | failures ending between the slits | failures at the time limit | failed / "
+        "successful episodes with a switch | failed / successful episodes starting hesitantly (first action's "
+        f"abs(y) < {HESITANT_ABS_Y:g}) | switches per episode | return |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     keys = list(dict.fromkeys((row["dataset"], row["model"], row["rule"]) for row in rows))
     for dataset, model, rule in keys:
@@ -192,12 +191,15 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
         hesitant = sum(row["failures_with_a_hesitant_start"] for row in cell)
         successes_hesitant = sum(row["successes_with_a_hesitant_start"] for row in cell)
         between = sum(round(row["share_hitting_wall_between_slits"] * row["n_episodes"]) for row in cell)
+        # Rows played before the time limit was counted leave the cell empty.
+        timed_out = [row.get("failures_at_the_time_limit") for row in cell]
+        timed_out_cell = MISSING if None in timed_out else f"{sum(timed_out)} of {failed}"
         interval = MISSING if low is None else f"[{low:.3f}, {high:.3f}]"
         lines.append(
             f"| {short_name(dataset)} | {model} | {rule} | {len(cell)} | "
             f"{sum(row['reproduced'] for row in cell)} of {len(cell)} | "
             f"{rate:.3f} {interval} ({failed} of {episodes}) | {', '.join(map(str, failures))} | "
-            f"{sum(f == 0 for f in failures)} | {between} of {failed} | "
+            f"{sum(f == 0 for f in failures)} | {between} of {failed} | {timed_out_cell} | "
             f"{with_switch} of {failed} / {successes_with_switch} of {succeeded} | "
             f"{hesitant} of {failed} / {successes_hesitant} of {succeeded} | "
             f"{np.mean([row['mode_switches_per_episode'] for row in cell]):.2f} | "
@@ -235,8 +237,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--budget", choices=list(BUDGETS), default=QUICK.name, help="the tables' runs at this budget")
     parser.add_argument("--model-dir", default=os.path.expanduser("~/.cache/sb3_coql/opt_failures"))
     parser.add_argument("--report-only", action="store_true")
+    parser.add_argument(
+        "--replay", action="store_true", help="play the models again where the report has their rows (a new measure)"
+    )
     args = parser.parse_args(argv)
-    done = {row_key(row) for row in merged_rows(OUTPUT, [], row_key)}
+    done = set() if args.replay else {row_key(row) for row in merged_rows(OUTPUT, [], row_key)}
     rows: list[dict[str, Any]] = []
     models = MODELS if args.only is None else [tuple(model.split("/", 1)) for model in args.only]
     budget = BUDGETS[args.budget]

@@ -510,6 +510,7 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
             "failures": n_failures, "failures_with_a_mode_switch": with_switch, "successes_with_a_mode_switch": 1,
             "failures_with_a_hesitant_start": n_failures, "successes_with_a_hesitant_start": 0,
             "share_hitting_wall_between_slits": n_failures / 100, "mode_switches_per_episode": 0.1,
+            "failures_at_the_time_limit": 0,
             "mean_return": -25.0 - 0.88 * n_failures,
         }
 
@@ -525,7 +526,11 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     cells = [cell.strip() for cell in line.strip("|").split("|")][1:]
     assert cells[2:4] == ["3", "3 of 3"]
     assert cells[4].startswith("0.007 [") and cells[4].endswith("(2 of 300)")
-    assert cells[5:10] == ["0, 2, 0", "2", "2 of 2", "2 of 2 / 3 of 298", "2 of 2 / 0 of 298"]
+    assert cells[5:11] == ["0, 2, 0", "2", "2 of 2", "0 of 2", "2 of 2 / 3 of 298", "2 of 2 / 0 of 298"]
+    # A row played before the time limit was counted leaves that cell empty rather than 0.
+    older = {key: value for key, value in row(3, 1, 1).items() if key != "failures_at_the_time_limit"}
+    line = next(line for line in failures.report([older], 100) if line.startswith("| nav-opt | BC, chunked"))
+    assert [cell.strip() for cell in line.strip("|").split("|")][9] == "\u2013"
 
 
 def test_the_actor_alone_rule_plays_one_candidate_and_restores_the_policy():
