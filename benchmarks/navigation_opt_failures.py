@@ -119,7 +119,13 @@ def trained_model(
 ) -> tuple[Any, bool]:
     """The table's run of (``label``, seed) on ``dataset`` at ``budget`` trained again and kept, and whether its
     curve and 50 final episodes are the table's own."""
+    import torch as th
+
     from sb3_coql import ALGORITHMS
+
+    # One thread, as the tables' runs: a model loaded from the cache is not trained, and torch's default of one
+    # thread per core makes two such jobs on two cores several times slower.
+    th.set_num_threads(1)
 
     variant = table_variant(table, label)
     name = run_name(variant, dataset, seed, budget.name)
