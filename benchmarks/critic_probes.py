@@ -45,6 +45,16 @@ def actor_weights(model, features: th.Tensor, actions: th.Tensor, generator: th.
     return None
 
 
+def denoising_errors(model, features: th.Tensor, actions: th.Tensor, generator: th.Generator) -> dict[int, float]:
+    """How well the actor's denoiser fits ``actions`` (scaled, as in training): the unweighted mean
+    ||eps - eps_theta(a_t, t, s)||^2 per noise level t, t and eps drawn from ``generator``."""
+    with th.no_grad():
+        t, noise, _, predicted = model.policy.noised_prediction(features, actions, generator)
+        error = ((noise - predicted) ** 2).mean(dim=-1).cpu().numpy()
+    steps = t.cpu().numpy()
+    return {int(step): float(error[steps == step].mean()) for step in np.unique(steps)}
+
+
 def weight_concentration(weights: np.ndarray, max_weight: float) -> dict[str, float]:
     """Mean, max, share clipped at ``max_weight``, effective sample share (sum w)^2 / (n sum w^2) and the share of the
     total weight on the heaviest 1 % of the rows."""

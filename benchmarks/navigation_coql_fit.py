@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from critic_probes import denoising_errors
 from navigation_slow_noisy import OUTCOMES, outcome
 from navigation_tables import (
     COQL,
@@ -114,15 +115,11 @@ def denoising_error(model, observations: np.ndarray, actions: np.ndarray) -> dic
 
     from sb3_coql.common.buffers import scale_actions
 
-    policy = model.policy
     generator = th.Generator(device=model.device).manual_seed(2024)
     with th.no_grad():
-        features = policy.observation_features(th.as_tensor(observations, device=model.device))
-        clean = th.as_tensor(scale_actions(actions, model.action_space), device=model.device)
-        t, noise, _, predicted = policy.noised_prediction(features, clean, generator)
-        error = ((noise - predicted) ** 2).mean(dim=-1).cpu().numpy()
-    steps = t.cpu().numpy()
-    return {int(step): float(error[steps == step].mean()) for step in np.unique(steps)}
+        features = model.policy.observation_features(th.as_tensor(observations, device=model.device))
+    clean = th.as_tensor(scale_actions(actions, model.action_space), device=model.device)
+    return denoising_errors(model, features, clean, generator)
 
 
 def raw_speed(model, observations: np.ndarray) -> float:

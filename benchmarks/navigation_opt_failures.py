@@ -47,6 +47,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from confidence import interval_estimate
+from critic_probes import denoising_errors
 from navigation_mode_switching import HESITANT_ABS_Y, diagnose
 from navigation_tables import (
     FULL,
@@ -71,6 +72,7 @@ DENSITY_KEEP_FRACTION = 0.5
 OUTPUT = NAVIGATION_RESULTS / "opt_failures"
 MISSING = "\u2013"
 BUDGETS = {budget.name: budget for budget in (QUICK, FULL)}
+ACTOR_FIT_BATCH = 4096
 
 
 def table_variant(table: str, label: str):
@@ -148,6 +150,21 @@ def trained_model(
     return ALGORITHMS[variant.algo].load(model_path, device="cpu"), reproduced
 
 
+def actor_fit(model, dataset: str) -> dict[int, float]:
+    """
+    The actor's unweighted denoising error per noise level t on one fixed batch of ``dataset``'s windows (of the
+    model's H), the same windows, t and noise for every model of that dataset: how well the actor fits the data's
+    actions. With the paper's weight Eq. 11's minimiser is cloning's, so a worse fit than plain denoising is what
+    the weight costs. A generator of its own: the model's sampling RNG is left alone.
+    """
+    import torch as th
+
+    model.set_dataset(dataset)
+    generator = th.Generator(device=model.device).manual_seed(12345)
+    batch = model._sample_window_batch(ACTOR_FIT_BATCH, generator)
+    return denoising_errors(model, batch.features, batch.actions, generator)
+
+
 def play(model, rule: Rule, n_episodes: int, seed: int, dataset: str = DATASET) -> dict[str, Any]:
     """``diagnose`` under one execution rule (the model's own k and density share restored after)."""
     policy = model.policy
@@ -211,6 +228,34 @@ def report(rows: Sequence[dict[str, Any]], n_episodes: int) -> list[str]:
             f"{np.mean([row['mode_switches_per_episode'] for row in cell]):.2f} | "
             f"{np.mean([row['mean_return'] for row in cell]):.1f} |"
         )
+    return lines + actor_fit_table(rows)
+
+
+def actor_fit_table(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Per (dataset, model): the actor's denoising error per noise level, mean over the seeds that recorded it."""
+    fits: dict[tuple[str, str], dict[int, dict[int, float]]] = {}
+    for row in rows:
+        if row.get("actor_denoising_error"):
+            fits.setdefault((row["dataset"], row["model"]), {})[row["seed"]] = {
+                int(step): error for step, error in row["actor_denoising_error"].items()
+            }
+    if not fits:
+        return []
+    steps = sorted({step for per_seed in fits.values() for fit in per_seed.values() for step in fit})
+    lines = [
+        "",
+        f"**The actors' fit of the data** (unweighted denoising error ||eps - eps_theta(a_t, t, s)||^2 per noise "
+        f"level t on one fixed batch of {ACTOR_FIT_BATCH} of the dataset's windows, the same windows, t and noise "
+        "for every model of a dataset; mean over seeds)",
+        "",
+        "| dataset | model | seeds | " + " | ".join(f"t = {step}" for step in steps) + " |",
+        "|---" * (3 + len(steps)) + "|",
+    ]
+    for (dataset, model), per_seed in fits.items():
+        errors = [np.mean([fit[step] for fit in per_seed.values()]) for step in steps]
+        lines.append(
+            f"| {short_name(dataset)} | {model} | {len(per_seed)} | " + " | ".join(f"{e:.3f}" for e in errors) + " |"
+        )
     return lines
 
 
@@ -255,14 +300,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         for seed in args.seeds:
             name = model_name(table, label, budget)
             model, reproduced = trained_model(table, label, seed, Path(args.model_dir), args.dataset, budget)
-            for rule in execution_rules(model.policy):
-                if (args.dataset, name, seed, rule.name) in done:
-                    continue
+            rules = [rule for rule in execution_rules(model.policy) if (args.dataset, name, seed, rule.name)
+                     not in done]
+            fit = actor_fit(model, args.dataset) if rules else None
+            for rule in rules:
                 row = {
                     "model": name, "table": table, "configuration": label, "dataset": args.dataset, "seed": seed,
                     "budget": budget.name, "rule": rule.name,
                     **{key: value for key, value in rule._asdict().items() if key != "name"},
-                    "n_episodes": args.n_episodes, "reproduced": reproduced,
+                    "n_episodes": args.n_episodes, "reproduced": reproduced, "actor_denoising_error": fit,
                     **play(model, rule, args.n_episodes, seed, args.dataset),
                 }
                 rows.append(row)

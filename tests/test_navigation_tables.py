@@ -554,3 +554,34 @@ def test_the_actor_alone_rule_plays_one_candidate_and_restores_the_policy():
     # No candidates to rank: nothing recorded about the chosen chunk against the others.
     assert set(sampled) == {1} and played["mean_abs_y_chosen"] is None
     assert model.policy.n_action_samples == 50
+
+
+def test_actor_fit_measures_the_denoiser_on_fixed_windows_and_leaves_the_sampling_alone():
+    import gymnasium as gym
+    import numpy as np
+
+    from sb3_coql import DiffusionBC
+
+    failures = load_benchmark("navigation_opt_failures")
+    env = gym.make("sb3_coql/Navigation-v1")
+
+    def model():
+        return DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2, seed=3)
+
+    measured, untouched = model(), model()
+    before = failures.actor_fit(measured, "navigation/opt-v2")
+    assert sorted(before) == list(range(1, measured.policy.n_diffusion_steps + 1))
+    assert failures.actor_fit(measured, "navigation/opt-v2") == before  # the same windows, t and noise
+    observation, _ = env.reset(seed=0)
+    assert np.array_equal(measured.predict(observation)[0], untouched.predict(observation)[0])
+    # Cloning the data lowers the error on the data's windows: the measure reads the fit.
+    after = failures.actor_fit(measured.learn(300), "navigation/opt-v2")
+    assert np.mean(list(after.values())) < np.mean(list(before.values()))
+
+    rows = [
+        {"dataset": "navigation/opt-v2", "model": "BC, chunked", "seed": seed,
+         "actor_denoising_error": {"1": 0.2 + seed / 10, "2": 0.05}}
+        for seed in (0, 1)
+    ]
+    table = failures.actor_fit_table([*rows, {**rows[0], "seed": 2, "actor_denoising_error": None}])
+    assert table[-1] == "| nav-opt | BC, chunked | 2 | 0.250 | 0.050 |"
