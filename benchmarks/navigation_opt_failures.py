@@ -50,7 +50,7 @@ from confidence import interval_estimate
 from critic_probes import denoising_errors
 from navigation_mode_switching import HESITANT_ABS_Y, diagnose
 from navigation_tables import (
-    FULL,
+    BUDGETS,
     NAVIGATION_RESULTS,
     QUICK,
     Budget,
@@ -71,7 +71,6 @@ COHERENT_KEEP_FRACTION = 0.25
 DENSITY_KEEP_FRACTION = 0.5
 OUTPUT = NAVIGATION_RESULTS / "opt_failures"
 MISSING = "\u2013"
-BUDGETS = {budget.name: budget for budget in (QUICK, FULL)}
 ACTOR_FIT_BATCH = 4096
 
 

@@ -27,12 +27,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from navigation_opt_failures import table_variant, trained_model
-from navigation_tables import FULL, NAVIGATION_RESULTS, QUICK, format_interval, interval_cell, short_name
+from navigation_tables import BUDGETS, FULL, NAVIGATION_RESULTS, format_interval, interval_cell, short_name
 from results_io import merged_rows, run_metadata, write_report
 from sb3_coql.datasets.navigation import navigation_env_id
 
 MODELS = (("chunked", "Filtered BC, top 10%"),)
-BUDGETS = {budget.name: budget for budget in (QUICK, FULL)}
 SEEDS = (0, 1, 2, 3, 4)
 TAIL_STEPS = 100
 OUTPUT = NAVIGATION_RESULTS / "stalls"

@@ -192,6 +192,8 @@ QUICK = Budget("quick", 10_000, 1000, 10, 50, SEEDS)
 # Three times the zoo configs' budget, for the curves to flatten; the curve every 2000 steps on 20 episodes.
 # About 3x the quick budget's cost.
 FULL = Budget("full", 30_000, 2000, 20, 50, SEEDS)
+# By name, for the scripts that study the tables' runs at either budget (``--budget``).
+BUDGETS = {budget.name: budget for budget in (QUICK, FULL)}
 
 COQL = Variant("CoQL", "coql")
 # DiffusionBC's arg-max column (``deterministic=True``), as its runs record it.

@@ -500,8 +500,8 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     assert failures.execution_rules(single_bc.policy) == [
         ("table's rule", 1, 1.0, False, 1.0, None), ("densest of 50 samples", 1, 1.0, True, 1.0, None),
     ]
-    assert failures.model_name("chunked", "CoQL", failures.FULL) == "CoQL, chunked, 30k steps"
-    assert failures.model_name("single", "IDQL", failures.QUICK) == "IDQL, single"
+    assert failures.model_name("chunked", "CoQL", failures.BUDGETS["full"]) == "CoQL, chunked, 30k steps"
+    assert failures.model_name("single", "IDQL", failures.BUDGETS["quick"]) == "IDQL, single"
 
     def row(seed, n_failures, with_switch):
         return {
