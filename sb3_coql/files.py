@@ -4,13 +4,17 @@ Crash-safe writes: a file or a folder appears under its final name complete, or 
 A process killed in the middle of a write (out of memory, pre-empted on a cluster, Ctrl-C) must never leave a
 truncated model, results file or dataset where a good one was. Everything here writes beside the target (same
 folder, so the same filesystem), flushes to disk, and renames into place with ``os.replace``, which POSIX and
-Windows make atomic: a reader sees the old file or the new one, never half of one.
+Windows make atomic: a reader sees the old file or the new one, never half of one. A folder that replaces a
+folder is swapped in with Linux's atomic exchange (``renameat2``), since ``os.replace`` cannot rename over a
+non-empty folder.
 
 The lowest layer of the package: it imports nothing from ``sb3_coql``, so that every other module
 (``datasets``, ``common``, the benchmarks) can use it.
 """
 
 import contextlib
+import ctypes
+import errno
 import json
 import os
 import re
@@ -243,6 +247,34 @@ def _staging_base(target: Path, root: Path | None) -> tuple[Path, Path | None]:
     return root, inner
 
 
+_RENAME_EXCHANGE = 2  # linux/fs.h
+
+
+def _exchange(first: Path, second: Path) -> bool:
+    """
+    Swap two existing folders atomically (Linux ``renameat2(RENAME_EXCHANGE)``, kernel 3.15+); whether it did.
+
+    ``os.replace`` cannot put a folder over a non-empty one, so without this a rebuild moves the old folder aside
+    and then the new one in, and a reader between the two renames finds nothing. False where the C library, the
+    kernel or the filesystem has no exchange (macOS, Windows, some network filesystems): the caller falls back.
+    """
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (AttributeError, OSError, TypeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_current_directory = -100  # AT_FDCWD
+    result = renameat2(
+        at_current_directory, os.fsencode(first), at_current_directory, os.fsencode(second), _RENAME_EXCHANGE
+    )
+    if result == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(code, f"could not swap {first} and {second}: {os.strerror(code)}")
+
+
 @contextlib.contextmanager
 def atomic_directory(
     target: str | os.PathLike[str], root: str | os.PathLike[str] | None = None, replace: bool = False
@@ -270,8 +302,11 @@ def atomic_directory(
     :param target: the final folder
     :param root: see above
     :param replace: whether a complete ``target`` that already exists is replaced; the old one is removed only
-        after the new one is in place, so a rebuild that dies keeps the old one. Without it, an existing target
-        raises ``FileExistsError`` before anything is built.
+        after the new one is in place, so a rebuild that dies keeps the old one. On Linux the two are swapped in
+        one atomic step, so a reader always finds a complete ``target``; where no such swap exists, the old one is
+        moved aside first, and a kill between the two renames leaves it hidden until the next build of ``target``
+        puts it back (:func:`remove_interrupted_builds`). Without ``replace``, an existing target raises
+        ``FileExistsError`` before anything is built.
     :yield: the staging folder (exists, empty but for the hidden marker)
     """
     target = Path(target)
@@ -300,14 +335,19 @@ def atomic_directory(
             (staging / BUILD_MARKER).unlink()
         _fsync_tree(built)
         target.parent.mkdir(parents=True, exist_ok=True)
-        old = None
-        if target.exists():
-            old = target.parent / _hidden_name(target, _REPLACED_SUFFIX)
-            os.replace(target, old)
-        os.replace(built, target)
-        fsync_directory(target.parent)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        if target.exists() and _exchange(built, target):
+            # One syscall swapped them: ``built`` now holds the old version, and no reader ever saw no target.
+            fsync_directory(target.parent)
+            shutil.rmtree(built, ignore_errors=True)
+        else:
+            old = None
+            if target.exists():  # no atomic swap here: two renames, and a kill between them is put right later
+                old = target.parent / _hidden_name(target, _REPLACED_SUFFIX)
+                os.replace(target, old)
+            os.replace(built, target)
+            fsync_directory(target.parent)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
         if inner is not None:
             shutil.rmtree(staging, ignore_errors=True)
     except BaseException:

@@ -37,7 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr
 
-from sb3_coql import IQL, CoQL
+from sb3_coql import IQL, CoQL, files
 from sb3_coql.common.save_util import SAFE_DATA_MEMBER, TRUST_PICKLED, ModelLoadError, describe_attributes
 from sb3_coql.datasets import BANDIT_GAUSSIAN, DatasetError, load_offline_data
 from sb3_coql.datasets import registry as dataset_registry
@@ -49,6 +49,7 @@ from sb3_coql.files import (
     atomic_write,
     atomic_write_text,
     interrupted_builds,
+    remove_interrupted_builds,
     remove_stale_temporaries,
 )
 from tests.algorithm_cases import make_model
@@ -765,6 +766,64 @@ def test_a_folder_build_that_raises_leaves_nothing_and_refuses_to_overwrite(tmp_
     assert not (target / BUILD_MARKER).exists()
 
 
+def _rebuild_killed_at_the_swap(target: Path, *, swap: bool, kill_after: bool) -> None:
+    """In a forked child, rebuild ``target`` (old -> new) and SIGKILL the child at the instant of the swap: just
+    before or just after the atomic exchange (``swap``), or between the two renames of the fallback."""
+
+    def rebuild() -> None:
+        real_exchange, real_replace = files._exchange, os.replace
+
+        def exchange(first, second):
+            if not swap:
+                return False
+            if not kill_after:
+                os.kill(os.getpid(), signal.SIGKILL)
+            assert real_exchange(first, second), "this filesystem has no atomic exchange"
+            os.kill(os.getpid(), signal.SIGKILL)
+
+        def replace(source, destination):
+            if Path(destination) == target:  # the old one is aside, the new one not yet in
+                os.kill(os.getpid(), signal.SIGKILL)
+            real_replace(source, destination)
+
+        files._exchange, os.replace = exchange, replace
+        with atomic_directory(target, replace=True) as staging:
+            (staging / "version").write_text("new")
+
+    _, status = os.waitpid(_fork(rebuild), 0)
+    assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, "the rebuild never reached the swap"
+
+
+@needs_fork
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="renameat2 exchange is Linux's")
+@pytest.mark.parametrize("kill_after", [False, True], ids=["killed before the swap", "killed after the swap"])
+def test_a_rebuild_killed_at_the_swap_always_leaves_a_whole_folder(tmp_path, kill_after):
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    if not files._exchange(tmp_path / "a", tmp_path / "b"):
+        pytest.skip("this filesystem has no atomic exchange: atomic_directory falls back to two renames")
+    (tmp_path / "a").rmdir(), (tmp_path / "b").rmdir()
+    target = tmp_path / "dataset"
+    with atomic_directory(target) as staging:
+        (staging / "version").write_text("old")
+    _rebuild_killed_at_the_swap(target, swap=True, kill_after=kill_after)
+    assert (target / "version").read_text() == ("new" if kill_after else "old")
+    assert sorted(p.name for p in target.iterdir()) == ["version"]
+    remove_interrupted_builds(target)
+    assert [p.name for p in tmp_path.iterdir()] == ["dataset"]  # the swapped-out old version is cleared
+
+
+@needs_fork
+def test_a_rebuild_killed_between_the_fallback_renames_gets_the_old_folder_back(tmp_path):
+    target = tmp_path / "dataset"
+    with atomic_directory(target) as staging:
+        (staging / "version").write_text("old")
+    _rebuild_killed_at_the_swap(target, swap=False, kill_after=False)
+    assert not target.exists()  # the window the atomic exchange closes
+    remove_interrupted_builds(target)
+    assert (target / "version").read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["dataset"]
+
+
 @needs_fork
 def test_temporaries_of_a_killed_writer_are_removed_only_when_it_is_dead(tmp_path):
     path = tmp_path / "model.zip"
@@ -932,8 +991,6 @@ def test_a_benchmark_killed_while_writing_its_report_keeps_the_previous_report_w
 def test_a_dead_build_of_one_target_is_not_taken_for_a_build_of_another_of_the_same_name(tmp_path):
     """hopper/medium-v0 and walker2d/medium-v0 stage side by side under one root: each build sees only its own."""
     import subprocess
-
-    from sb3_coql import files
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead_pid = int(dead.stdout)
