@@ -16,7 +16,12 @@ data's own advantages Q(s, a) - V(s), and per noise level t the weights and thei
 advantage (how much a window's weight says about the window's own action).
 
     python benchmarks/navigation_coql_stability.py                      # the variants below, seeds 2 and 3
+    python benchmarks/navigation_coql_stability.py --budget full --only "CoQL, actor lr cosine decay" --seeds 0
     python benchmarks/navigation_coql_stability.py --report-only
+
+``--budget full`` runs the full chunked table's protocol (30k steps, the curve every 2k on 20 episodes); the report
+keeps the budgets apart (a full run's label ends in ", 30k steps") and compares each with the chunked table's CoQL
+runs of its own budget.
 
 Writes ``benchmarks/results/navigation/coql_stability.{json,md}`` (runs in ``.../coql_stability/runs``).
 """
@@ -35,6 +40,7 @@ from confidence import interval_estimate, probability_of_improvement
 from critic_probes import coql_data_weights, data_advantages, weight_concentration
 from navigation_coql_fit import step_speeds
 from navigation_tables import (
+    BUDGETS,
     COQL,
     DATASETS,
     NAVIGATION_RESULTS,
@@ -62,6 +68,11 @@ VARIANTS = (
         "coql",
         {"actor_lr_decay": True, "policy_kwargs": {"consistent_critic_prior": "value"}},
         **CHUNKING,
+    ),
+    # The full budget's collapse on nav-slow (chunked table at 30k): every learning rate at IQL's 3e-4 (the class
+    # default) instead of the zoo entry's 1e-3; the actor's decay still spans the run.
+    Variant(
+        "CoQL, actor lr cosine decay, lr 3e-4", "coql", {"actor_lr_decay": True, "learning_rate": 3e-4}, **CHUNKING
     ),
 )
 PROBE_BATCH = 4096
@@ -132,6 +143,18 @@ CHUNKED_REFERENCES = {
 }
 
 
+def labelled_by_budget(run: dict[str, Any], label: str) -> dict[str, Any]:
+    """``run`` under ``label``, with its budget in the label unless it is the quick one, so the report's rows never
+    mix budgets."""
+    suffix = "" if run["budget"] == QUICK.name else f", {run['steps'] // 1000}k steps"
+    return {**run, "configuration": label + suffix}
+
+
+def reference_label(run: dict[str, Any]) -> str:
+    """The label of the chunked table's CoQL runs at ``run``'s budget."""
+    return labelled_by_budget(run, next(iter(CHUNKED_REFERENCES)))["configuration"]
+
+
 def interval_text(values: Sequence[float], fmt: str) -> str:
     mean, lower, upper = interval_estimate(values)
     spread = "" if lower is None else f" [{lower:{fmt}}, {upper:{fmt}}]"
@@ -148,8 +171,10 @@ def summary(runs: Sequence[dict[str, Any]]) -> list[str]:
         for dataset in datasets:
             cell = [r for r in runs if r["configuration"] == label and r["dataset"] == dataset]
             cells.append(
-                "\u2013" if not cell else
-                interval_text([r["final"]["stochastic"]["success_rate"] for r in cell], ".2f") + " / "
+                "\u2013"
+                if not cell
+                else interval_text([r["final"]["stochastic"]["success_rate"] for r in cell], ".2f")
+                + " / "
                 + interval_text([r["final"]["stochastic"]["mean_return"] for r in cell], ".1f")
             )
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -159,13 +184,12 @@ def summary(runs: Sequence[dict[str, Any]]) -> list[str]:
 def improvement_over_reference(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]]) -> list[str]:
     """
     rliable's P(variant > reference) per dataset and metric (final, stochastic selection), against the first of the
-    references (the chunked table's CoQL as the zoo config trains it), for every variant with at least two seeds.
+    references at the variant's budget (the chunked table's CoQL as the zoo config trains it), for every variant
+    with at least two seeds.
     """
-    reference_label = next(iter(CHUNKED_REFERENCES))
-    reference = [run for run in references if run["configuration"] == reference_label]
     lines = [
-        f"**P(variant > {reference_label})**, rliable's probability of improvement [95% bootstrap interval], "
-        "final, stochastic selection, success / return:",
+        f"**P(variant > {next(iter(CHUNKED_REFERENCES))})** at the variant's budget, rliable's probability of "
+        "improvement [95% bootstrap interval], final, stochastic selection, success / return:",
         "",
         "| variant | dataset | P, success | P, return |",
         "|---|---|---|---|",
@@ -173,7 +197,10 @@ def improvement_over_reference(runs: Sequence[dict[str, Any]], references: Seque
     for label in dict.fromkeys(run["configuration"] for run in runs):
         for dataset in DATASETS:
             cell = [run for run in runs if run["configuration"] == label and run["dataset"] == dataset]
-            base = [run for run in reference if run["dataset"] == dataset]
+            base = [
+                run for run in references
+                if cell and run["configuration"] == reference_label(cell[0]) and run["dataset"] == dataset
+            ]  # fmt: skip
             if len(cell) < 2 or len(base) < 2:
                 continue
             texts = []
@@ -193,12 +220,13 @@ def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] 
         "# CoQL on navigation: stability against the advantage weights",
         "",
         "Chunks of H = 4, k = 2, the navigation tables' quick protocol (10k gradient steps, 10 episodes per",
-        "evaluation, stochastic selection); at each evaluation the advantage weights of one fixed batch of",
+        'evaluation, stochastic selection; a label ending in "30k steps": the full protocol, 30k steps, 20',
+        "episodes every 2k); at each evaluation the advantage weights of one fixed batch of",
         f"{PROBE_BATCH} windows. ESS: effective sample share (sum w)^2 / (n sum w^2); top 1 %: share of the batch's",
         "weight on its 1 % heaviest windows. Written by `benchmarks/navigation_coql_stability.py`.",
         "",
         "**Final success / return, stochastic selection** (mean [95% stratified-bootstrap interval] (seeds); the "
-        "\"chunked table\" rows are that table's CoQL runs, trained by the same function without the probe):",
+        '"chunked table" rows are that table\'s CoQL runs, trained by the same function without the probe):',
         "",
         *summary([*references, *runs]),
         "",
@@ -246,30 +274,41 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--only", nargs="+", default=None, help="variant labels to run")
     parser.add_argument("--datasets", nargs="+", default=[DATASET], help=f"default {DATASET}")
+    parser.add_argument("--budget", choices=sorted(BUDGETS), default=QUICK.name, help="the table's budget to train at")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
+    budget = BUDGETS[args.budget]
     runs_dir = OUTPUT / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     variants = [v for v in VARIANTS if args.only is None or v.label in args.only]
-    missing = [] if args.report_only else missing_runs(runs_dir, variants, args.datasets, args.seeds, QUICK.name)
+    missing = [] if args.report_only else missing_runs(runs_dir, variants, args.datasets, args.seeds, budget.name)
     for variant, dataset, seed, path in missing:
         probe = WeightProbe()
         job = {
-            "spec": run_spec(variant, dataset, seed, QUICK), "label": variant.label, "key": variant.key,
-            "budget": QUICK.name, "path": str(path), "device": "cpu", "probe": probe,
+            "spec": run_spec(variant, dataset, seed, budget),
+            "label": variant.label,
+            "key": variant.key,
+            "budget": budget.name,
+            "path": str(path),
+            "device": "cpu",
+            "probe": probe,
         }
         record = train_and_evaluate(job)
         record["probes"] = probe.records
         atomic_write_text(path, json.dumps(record, indent=2) + "\n")
     runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     order = {v.label: i for i, v in enumerate(VARIANTS)}
-    runs.sort(key=lambda run: (order.get(run["configuration"], 99), DATASETS.index(run["dataset"]), run["seed"]))
+    runs.sort(
+        key=lambda run: (run["steps"], order.get(run["configuration"], 99), DATASETS.index(run["dataset"]), run["seed"])
+    )
+    runs = [labelled_by_budget(run, run["configuration"]) for run in runs]
     references = [
-        {**run, "configuration": label}
+        labelled_by_budget(run, label)
         for label, folder in CHUNKED_REFERENCES.items()
         for run in (json.loads(path.read_text()) for path in sorted(folder.glob(f"{COQL.key}__navigation_*H4_k2*")))
-        if run["variant"] == COQL.key
+        if run["variant"] == COQL.key and run["budget"] in BUDGETS
     ]
+    references.sort(key=lambda run: run["steps"])  # stable: each budget's rows in CHUNKED_REFERENCES' order
     write_report(
         {**run_metadata("navigation_coql_stability"), "runs": runs}, OUTPUT, report(runs, references), echo=False
     )
