@@ -214,6 +214,13 @@ def improvement_over_reference(runs: Sequence[dict[str, Any]], references: Seque
     return lines
 
 
+def weighted_speed(probe: dict[str, Any]) -> str:
+    """The data's speed under the weights, of its plain mean (a dash for the runs probed before it was recorded)."""
+    if "weighted_data_speed" not in probe:
+        return "\u2013"
+    return f"{probe['weighted_data_speed']:.2f} of {probe['data_speed']:.2f}"
+
+
 def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] = ()) -> list[str]:
     """Per variant and seed: the curve's success and, beside it, the weights' statistics at each evaluation."""
     lines = [
@@ -223,7 +230,9 @@ def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] 
         'evaluation, stochastic selection; a label ending in "30k steps": the full protocol, 30k steps, 20',
         "episodes every 2k); at each evaluation the advantage weights of one fixed batch of",
         f"{PROBE_BATCH} windows. ESS: effective sample share (sum w)^2 / (n sum w^2); top 1 %: share of the batch's",
-        "weight on its 1 % heaviest windows. Written by `benchmarks/navigation_coql_stability.py`.",
+        "weight on its 1 % heaviest windows; data's speed, weighted: the windows' mean action norm under the weights,",
+        "of its plain mean (which actions the weights pull the actor towards). Written by",
+        "`benchmarks/navigation_coql_stability.py`.",
         "",
         "**Final success / return, stochastic selection** (mean [95% stratified-bootstrap interval] (seeds); the "
         '"chunked table" rows are that table\'s CoQL runs, trained by the same function without the probe):',
@@ -240,15 +249,15 @@ def report(runs: Sequence[dict[str, Any]], references: Sequence[dict[str, Any]] 
             f"{final['success_rate']:.2f}, "
             f"return {final['mean_return']:.1f}",
             "",
-            "| step | success | return | mean w | clipped | ESS | top 1 % | std(Q - V) data |",
-            "|---|---|---|---|---|---|---|---|",
+            "| step | success | return | mean w | clipped | ESS | top 1 % | std(Q - V) data | data's speed, weighted |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         curve = run["curve"]
         for i, probe in enumerate(run["probes"]):
             lines.append(
                 f"| {probe['gradient_steps']} | {curve['success_rate'][i]:.1f} | {curve['mean_return'][i]:.1f} | "
                 f"{probe['weight_mean']:.2f} | {probe['clipped_share']:.3f} | {probe['effective_sample_share']:.2f} | "
-                f"{probe['top1pct_weight_share']:.2f} | {probe['data_advantage_std']:.2f} |"
+                f"{probe['top1pct_weight_share']:.2f} | {probe['data_advantage_std']:.2f} | {weighted_speed(probe)} |"
             )
         for probe in (run["probes"][0], run["probes"][-1]):
             if "per_step" not in probe:
