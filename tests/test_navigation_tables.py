@@ -1,5 +1,4 @@
 """benchmarks/navigation_tables.py without training: its resume logic, its intervals, its report of the runs present."""
-
 import dataclasses
 import json
 from pathlib import Path
@@ -39,10 +38,7 @@ def finished_run(variant, seed: int, success: float, mean_return: float, budget=
         },
         "best_during_training": {"gradient_steps": 20, **evaluation},
         "demonstrations": {
-            "success_rate": 0.7,
-            "mean_return": -50.0,
-            "std_return": 20.0,
-            "success_mean_return": -40.0,
+            "success_rate": 0.7, "mean_return": -50.0, "std_return": 20.0, "success_mean_return": -40.0,
             "n_episodes": 200,
         },
     }
@@ -97,29 +93,16 @@ def test_eta_sweep_reuses_the_single_tables_runs_at_the_same_eta_under_its_own_n
 
 
 def test_eta_sweep_tunes_on_one_seed_of_every_dataset_and_names_the_best_eta(tmp_path, monkeypatch):
-    args = type(
-        "Args",
-        (),
-        {
-            "full": False,
-            "seeds": None,
-            "table": "eta-sweep",
-            "steps": None,
-            "eval_freq": None,
-            "n_eval_episodes": None,
-            "n_final_episodes": None,
-        },
-    )()
+    args = type("Args", (), {"full": False, "seeds": None, "table": "eta-sweep", "steps": None, "eval_freq": None,
+                             "n_eval_episodes": None, "n_final_episodes": None})()
     assert tables.resolve_budget(args).seeds == (0,)
     args.table = "single"
     assert tables.resolve_budget(args).seeds == tables.SEEDS
 
     variants = tables.table_variants("eta-sweep", etas=(0.05,))
     runs = [
-        finished_run(variants[0], 0, 0.2, -100.0),
-        finished_run(variants[1], 0, 0.9, -30.0),
-        finished_run(variants[2], 0, 0.9, -40.0),
-        finished_run(variants[3], 0, 0.9, -35.0),
+        finished_run(variants[0], 0, 0.2, -100.0), finished_run(variants[1], 0, 0.9, -30.0),
+        finished_run(variants[2], 0, 0.9, -40.0), finished_run(variants[3], 0, 0.9, -35.0),
     ]
     cells = tables.summarize(runs, variants, [DATASET])
     choices = {choice["algo"]: choice for choice in tables.eta_choices(cells, variants, [DATASET])}
@@ -258,7 +241,7 @@ def test_a_longer_budget_is_read_against_the_shorter_budgets_runs_of_the_same_se
     assert "**Has the quick budget converged?** Final evaluation (each method's protocol) at 10 steps" in text
     assert lines[2] in text
     # The per-dataset table puts a row's every measure side by side, the shorter budget's change among them.
-    per_dataset = text[text.index("**nav-noisy at 20 steps**") :].splitlines()[2:6]
+    per_dataset = text[text.index("**nav-noisy at 20 steps**"):].splitlines()[2:6]
     assert per_dataset[0] == (
         "| nav-noisy, 20 steps | seeds | success | return | success, arg-max | return, arg-max "
         "| 10 → 20, success (return) | last fifth |"
@@ -292,30 +275,9 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     for seed, (success, mean_return) in enumerate([(1.0, -26.0), (0.8, -40.0)]):
         write_run(runs_dir, finished_run(coql, seed, success, mean_return))
         write_run(runs_dir, finished_run(idql, seed, 0.5, -70.0))
-    arguments = [
-        "--table",
-        "chunked",
-        "--datasets",
-        DATASET,
-        "--runs-dir",
-        str(runs_dir),
-        "--output",
-        str(output),
-        "--figure",
-        str(figure),
-        "--steps",
-        "20",
-        "--eval-freq",
-        "10",
-        "--n-eval-episodes",
-        "2",
-        "--n-final-episodes",
-        "3",
-        "--seeds",
-        "0",
-        "1",
-        "--report-only",
-    ]
+    arguments = ["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
+                 "--figure", str(figure), "--steps", "20", "--eval-freq", "10", "--n-eval-episodes", "2",
+                 "--n-final-episodes", "3", "--seeds", "0", "1", "--report-only"]
     tables.main(arguments)
 
     text = output.with_suffix(".md").read_text()
@@ -328,7 +290,7 @@ def test_report_only_tables_from_the_runs_present(tmp_path):
     assert "| CoQL | 0.90 [0.80, 1.00] (2) |" in text
     pair = "| nav-noisy | H = 4, k = 2 | CoQL vs IDQL | success rate |"
     assert pair + " 0.90 [0.80, 1.00] (2) | 0.50 [0.50, 0.50] (2) | 1.00" in text
-    fastest = text[text.index("**Return of the successful episodes") :]
+    fastest = text[text.index("**Return of the successful episodes"):]
     assert "| demonstrations | -40.0 |" in fastest and "| CoQL | -33.0 [-40.0, -26.0] (2) |" in fastest
     report = json.loads(output.with_suffix(".json").read_text())
     # The report covers the table's five seeds besides the two asked for (three of them with no runs here).
@@ -354,29 +316,9 @@ def train_part_of_the_chunked_table(tmp_path, monkeypatch, selection: list[str])
         return [], []
 
     monkeypatch.setattr(tables, "run_jobs", run_jobs)
-    tables.main(
-        [
-            "--table",
-            "chunked",
-            "--datasets",
-            DATASET,
-            "--runs-dir",
-            str(runs_dir),
-            "--output",
-            str(output),
-            "--figure",
-            str(tmp_path / "figure.png"),
-            "--steps",
-            "20",
-            "--eval-freq",
-            "10",
-            "--n-eval-episodes",
-            "2",
-            "--n-final-episodes",
-            "3",
-            *selection,
-        ]
-    )
+    tables.main(["--table", "chunked", "--datasets", DATASET, "--runs-dir", str(runs_dir), "--output", str(output),
+                 "--figure", str(tmp_path / "figure.png"), "--steps", "20", "--eval-freq", "10",
+                 "--n-eval-episodes", "2", "--n-final-episodes", "3", *selection])
     return trained, output
 
 
@@ -456,10 +398,8 @@ def test_coql_weights_table_compares_forward_weights_with_the_papers_coql_and_id
     pairs = [(first.label, second.label) for first, second in tables.comparison_pairs(variants)]
     assert pairs == [("CoQL", "IDQL"), ("CoQL, forward weights", "IDQL"), ("CoQL, forward weights", "CoQL")]
     runs = [
-        finished_run(forward, 0, 1.0, -30.0),
-        finished_run(forward, 1, 0.9, -35.0),
-        finished_run(tables.COQL, 0, 0.2, -130.0),
-        finished_run(tables.COQL, 1, 0.1, -140.0),
+        finished_run(forward, 0, 1.0, -30.0), finished_run(forward, 1, 0.9, -35.0),
+        finished_run(tables.COQL, 0, 0.2, -130.0), finished_run(tables.COQL, 1, 0.1, -140.0),
     ]
     rows = {(row["first"], row["second"]): row for row in tables.compare(runs, variants, [DATASET])}
     better = rows[("CoQL, forward weights", "CoQL")]["success_rate"]
@@ -526,12 +466,8 @@ def test_iql_is_evaluated_and_reported_by_its_own_protocol_its_gaussians_mean(tm
     # Read back in a report: the protocol column holds the mean's score, the comparison column the sample's.
     mean_run = finished_run(iql, 0, 0.4, -90.0)
     mean_run["protocol"] = "argmax"
-    mean_run["final"]["argmax"] = {
-        "success_rate": 1.0,
-        "mean_return": -30.0,
-        "returns": [-30.0] * 10,
-        "successes": [True] * 10,
-    }
+    mean_run["final"]["argmax"] = {"success_rate": 1.0, "mean_return": -30.0, "returns": [-30.0] * 10,
+                                   "successes": [True] * 10}
     older = finished_run(idql, 0, 0.8, -40.0)
     assert "protocol" not in older and tables.protocol_final(older) is older["final"]["stochastic"]
     cells = tables.summarize([mean_run, older], [iql, idql], [DATASET])
@@ -565,47 +501,28 @@ def test_opt_failure_rules_and_report_count_failed_episodes_and_failure_free_see
     single_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2")
     chunked_bc = DiffusionBC("MlpPolicy", env, dataset="navigation/opt-v2", chunk_size=4, n_action_steps=2)
     assert [rule.name for rule in failures.execution_rules(chunked_critic.policy)] == [
-        "table's rule",
-        "whole chunks (k = 4)",
-        "coherent 0.25",
-        "arg-max",
-        "densest 0.5",
-        "densest 0.5, arg-max",
+        "table's rule", "whole chunks (k = 4)", "coherent 0.25", "arg-max", "densest 0.5", "densest 0.5, arg-max",
         "one sample (the actor alone)",
     ]
     assert [rule[3:] for rule in failures.execution_rules(chunked_critic.policy)[-4:]] == [
-        (True, 1.0, None),
-        (False, 0.5, None),
-        (True, 0.5, None),
-        (False, 1.0, 1),
+        (True, 1.0, None), (False, 0.5, None), (True, 0.5, None), (False, 1.0, 1),
     ]
     assert [rule[1:4] for rule in failures.execution_rules(chunked_bc.policy)] == [
-        (2, 1.0, False),
-        (4, 1.0, False),
-        (2, 1.0, True),
+        (2, 1.0, False), (4, 1.0, False), (2, 1.0, True),
     ]
     assert failures.execution_rules(single_bc.policy) == [
-        ("table's rule", 1, 1.0, False, 1.0, None),
-        ("densest of 50 samples", 1, 1.0, True, 1.0, None),
+        ("table's rule", 1, 1.0, False, 1.0, None), ("densest of 50 samples", 1, 1.0, True, 1.0, None),
     ]
     assert failures.model_name("chunked", "CoQL", failures.BUDGETS["full"]) == "CoQL, chunked, 30k steps"
     assert failures.model_name("single", "IDQL", failures.BUDGETS["quick"]) == "IDQL, single"
 
     def row(seed, n_failures, with_switch):
         return {
-            "dataset": "navigation/opt-v2",
-            "model": "BC, chunked",
-            "rule": "table's rule",
-            "seed": seed,
-            "n_episodes": 100,
-            "reproduced": True,
-            "failures": n_failures,
-            "failures_with_a_mode_switch": with_switch,
-            "successes_with_a_mode_switch": 1,
-            "failures_with_a_hesitant_start": n_failures,
-            "successes_with_a_hesitant_start": 0,
-            "share_hitting_wall_between_slits": n_failures / 100,
-            "mode_switches_per_episode": 0.1,
+            "dataset": "navigation/opt-v2", "model": "BC, chunked", "rule": "table's rule", "seed": seed,
+            "n_episodes": 100, "reproduced": True,
+            "failures": n_failures, "failures_with_a_mode_switch": with_switch, "successes_with_a_mode_switch": 1,
+            "failures_with_a_hesitant_start": n_failures, "successes_with_a_hesitant_start": 0,
+            "share_hitting_wall_between_slits": n_failures / 100, "mode_switches_per_episode": 0.1,
             "failures_at_the_time_limit": 0,
             "mean_return": -25.0 - 0.88 * n_failures,
         }
@@ -675,12 +592,8 @@ def test_actor_fit_measures_the_denoiser_on_fixed_windows_and_leaves_the_samplin
     assert np.mean(list(after.values())) < np.mean(list(before.values()))
 
     rows = [
-        {
-            "dataset": "navigation/opt-v2",
-            "model": "BC, chunked",
-            "seed": seed,
-            "actor_denoising_error": {"1": 0.2 + seed / 10, "2": 0.05},
-        }
+        {"dataset": "navigation/opt-v2", "model": "BC, chunked", "seed": seed,
+         "actor_denoising_error": {"1": 0.2 + seed / 10, "2": 0.05}}
         for seed in (0, 1)
     ]
     table = failures.actor_fit_table([*rows, {**rows[0], "seed": 2, "actor_denoising_error": None}])
