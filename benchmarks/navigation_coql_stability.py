@@ -74,6 +74,14 @@ VARIANTS = (
     Variant(
         "CoQL, actor lr cosine decay, lr 3e-4", "coql", {"actor_lr_decay": True, "learning_rate": 3e-4}, **CHUNKING
     ),
+    # The same collapse with the weight on the data's own action noised to t - 1 (at t = 1 IQL's AWR weight): the
+    # single table's diagnosis names it as what would change an actor fitted through the paper's weight.
+    Variant(
+        "CoQL, actor lr cosine decay, forward weights",
+        "coql",
+        {"actor_lr_decay": True, "weighted_action": "forward"},
+        **CHUNKING,
+    ),
 )
 PROBE_BATCH = 4096
 OUTPUT = NAVIGATION_RESULTS / "coql_stability"
