@@ -302,13 +302,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     for variant, dataset, seed, path in missing:
         probe = WeightProbe()
         job = {
-            "spec": run_spec(variant, dataset, seed, budget),
-            "label": variant.label,
-            "key": variant.key,
-            "budget": budget.name,
-            "path": str(path),
-            "device": "cpu",
-            "probe": probe,
+            "spec": run_spec(variant, dataset, seed, budget), "label": variant.label, "key": variant.key,
+            "budget": budget.name, "path": str(path), "device": "cpu", "probe": probe,
         }
         record = train_and_evaluate(job)
         record["probes"] = probe.records

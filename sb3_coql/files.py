@@ -335,19 +335,18 @@ def atomic_directory(
             (staging / BUILD_MARKER).unlink()
         _fsync_tree(built)
         target.parent.mkdir(parents=True, exist_ok=True)
-        if target.exists() and _exchange(built, target):
-            # One syscall swapped them: ``built`` now holds the old version, and no reader ever saw no target.
-            fsync_directory(target.parent)
-            shutil.rmtree(built, ignore_errors=True)
-        else:
-            old = None
-            if target.exists():  # no atomic swap here: two renames, and a kill between them is put right later
-                old = target.parent / _hidden_name(target, _REPLACED_SUFFIX)
-                os.replace(target, old)
+        old = None
+        if not target.exists():
             os.replace(built, target)
-            fsync_directory(target.parent)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
+        elif _exchange(built, target):
+            old = built  # one syscall swapped them: no reader ever saw no target
+        else:  # no atomic swap here: two renames, and a kill between them is put right by the next build
+            old = target.parent / _hidden_name(target, _REPLACED_SUFFIX)
+            os.replace(target, old)
+            os.replace(built, target)
+        fsync_directory(target.parent)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
         if inner is not None:
             shutil.rmtree(staging, ignore_errors=True)
     except BaseException:
